@@ -1,11 +1,14 @@
-"""CUP's wall-clock cost per env step relative to SAC, side by side in one process, on push-wall-v3,
-timed in interleaved chunks (SAC, CUP, SAC, ...).
+"""CUP's (and the other source-reusing learners') wall-clock cost per env step relative to SAC, side
+by side in one process, on push-wall-v3, timed in interleaved chunks (SAC, CUP, ..., SAC, CUP, ...),
+so a change in machine load hits every method alike.
 
 3 sources of the zoo's architecture (2x256 tanh-Gaussian MLPs; `random:1..3`, so the benchmark
-does not depend on which zoo files exist), KL term active from the first update. Timed after a
-warm-up past the random phase. Usage:
+does not depend on which zoo files exist), CUP's KL term active from the first update, PTF's
+options from the first step. Timed after a warm-up past the random phase. Usage:
 
     python benchmarks/overhead_cup.py --out benchmarks/results/overhead_cup.json [--presets cpu paper]
+    python benchmarks/overhead_cup.py --algos sac cup multipolar ptf haar --presets cpu \
+        --out benchmarks/results/overhead_methods.json
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ def make_trainer(preset_name: str, algo: str, precision: str, tmp: str) -> Train
     cfg = dataclasses.replace(
         cfg, task="push-wall-v3", algo=algo, steps=10**9, run_dir=f"{tmp}/{algo}", progress=False,
         random_steps=random_steps, buffer_size=100_000, torch_threads=torch.get_num_threads(),
-        sources=SOURCES if algo == "cup" else (), cup=dataclasses.replace(cfg.cup, kl_start=0),
+        sources=SOURCES if algo != "sac" else (), cup=dataclasses.replace(cfg.cup, kl_start=0),
+        ptf=dataclasses.replace(cfg.ptf, option_start=0),
         sac=dataclasses.replace(cfg.sac, precision=precision),
     )
     trainer = Trainer(cfg)
@@ -53,21 +57,25 @@ def main() -> None:
     p.add_argument("--precision", default="fp32")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--algos", nargs="+", default=["sac", "cup"], help="SAC first: the others are timed against it")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
     for name in args.presets:
         chunk = 500 if name == "cpu" else 1000
         with tempfile.TemporaryDirectory() as tmp:
-            trainers = {algo: make_trainer(name, algo, args.precision, tmp) for algo in ("sac", "cup")}
-            seconds = {"sac": 0.0, "cup": 0.0}
-            for _ in range(args.rounds):  # interleaved, so load changes hit both alike
+            trainers = {algo: make_trainer(name, algo, args.precision, tmp) for algo in args.algos}
+            seconds = dict.fromkeys(args.algos, 0.0)
+            for _ in range(args.rounds):  # interleaved, so load changes hit every method alike
                 for algo, trainer in trainers.items():
                     seconds[algo] += advance(trainer, chunk)
         timed = chunk * args.rounds
-        sac, cup = timed / seconds["sac"], timed / seconds["cup"]
-        row = {"preset": name, "precision": args.precision, "threads": args.threads, "timed_env_steps": timed,
-               "sac_steps_per_s": sac, "cup_steps_per_s": cup, "cup_over_sac_time_per_step": sac / cup}
+        rate = {algo: timed / seconds[algo] for algo in args.algos}
+        row = {"preset": name, "precision": args.precision, "threads": args.threads, "timed_env_steps": timed}
+        for algo in args.algos:
+            row[f"{algo}_steps_per_s"] = rate[algo]
+            if algo != "sac":
+                row[f"{algo}_over_sac_time_per_step"] = rate["sac"] / rate[algo]
         rows.append(row)
         print(json.dumps(row), flush=True)
     with open(args.out, "w") as f:

@@ -42,6 +42,7 @@ def test_every_experiment_expands_to_its_listed_size_and_layout(tmp_path):
     expected = {  # (tasks, methods) per experiment; seeds default to 6
         "main": (6, 2 + extra), "six-sources": (6, 1 + extra), "source-sets": (1, 3), "random-sources": (1, 9),
         "hyperparams": (1, 9), "push-on-push": (1, 2), "harder-tasks": (2, 2),
+        "guided-exploration": (2, 3),
     }
     assert set(EXPERIMENTS) == set(expected)
     for name, (tasks, methods) in expected.items():
@@ -72,12 +73,33 @@ def test_every_experiment_expands_to_its_listed_size_and_layout(tmp_path):
     assert hp["cup"] == (30.0, 3e-3) and len(hp) == 9
     assert all(0.04 <= b1 * b2 <= 1.0 for b1, b2 in hp.values())
     assert {r.task for r in expand("harder-tasks", out=tmp_path, seeds=1)} == {"bin-picking-v3", "stick-pull-v3"}
+    ge = {r.variant: r.config.cup.guided_exploration for r in expand("guided-exploration", out=tmp_path, seeds=1)}
+    assert ge == {"cup": 0.0, "cup-ge0.5": 0.5, "sac": 0.0}
+    assert {r.config.sac.init_temperature for r in expand("guided-exploration", out=tmp_path, seeds=1)} == {0.1}
     push = expand("push-on-push", out=tmp_path, seeds=1)
     assert {r.task for r in push} == {"push-v3"} and "zoo:push-v3" in push[0].config.sources
     # the test-only overrides
     toy = toy_grid("push-on-push", tmp_path, seeds=3)
     assert len(toy) == 6 and all(r.config.task == TOY and r.config.sac.hidden == (16, 16) for r in toy)
     assert all(s.startswith("random:") for r in toy for s in r.config.sources)
+
+
+def test_grid_subsets_tasks_and_methods_in_seed_major_order(tmp_path):
+    from cuprl.errors import CuprlError
+
+    runs = expand("main", out=tmp_path, seeds=2, steps=20_000, tasks=["push-wall-v3", "pick-place-wall-v3"],
+                  methods=["sac", "cup"], eval_every=2500)
+    assert len(runs) == 2 * 2 * 2
+    # seed-major: every task and method at seed 0 before any seed 1 (a sweep cut short stays comparable)
+    assert [r.seed for r in runs] == [0, 0, 0, 0, 1, 1, 1, 1]
+    assert {(r.task, r.variant) for r in runs[:4]} == {(t, m) for t in ("push-wall-v3", "pick-place-wall-v3")
+                                                        for m in ("cup", "sac")}
+    assert all(r.config.eval_every == 2500 for r in runs)
+    assert expand("main", out=tmp_path, seeds=1)[0].config.eval_every == 10_000  # the preset's
+    with pytest.raises(CuprlError, match="no method 'nope'.*its methods are cup, sac"):
+        expand("main", out=tmp_path, seeds=1, methods=["cup", "nope"])
+    with pytest.raises(CuprlError, match="eval-every"):
+        expand("main", out=tmp_path, seeds=1, eval_every=0)
 
 
 def test_experiment_cli_list_and_dry_run(tmp_path, capsys):
@@ -88,6 +110,10 @@ def test_experiment_cli_list_and_dry_run(tmp_path, capsys):
     assert main(["experiment", "harder-tasks", "--seeds", "2", "--out", str(tmp_path), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "harder-tasks: 8 runs (8 new)" in out and "bin-picking-v3/cup/s1" in out
+    assert main(["experiment", "main", "--tasks", "push-wall-v3", "--methods", "cup,sac", "--seeds", "1",
+                 "--out", str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "main: 2 runs (2 new)" in out and "push-wall-v3/sac/s0" in out
     assert not (tmp_path / "harder-tasks").exists()
     assert main(["experiment", "nope", "--out", str(tmp_path)]) == 2
 
@@ -184,14 +210,15 @@ def _synthetic_run(root, experiment, task, variant, algo, seed, level, ea=False)
     d.joinpath("config.json").write_text(json.dumps({"config": {"task": task, "algo": algo, "seed": seed}}))
     d.joinpath("experiment.json").write_text(json.dumps({"experiment": experiment, "variant": variant}))
     rng = np.random.default_rng(zlib.crc32(f"{task}{variant}{seed}".encode()))
-    cols = ["step", "eval/success_rate", "eval/return"] + (
+    cost = {"cup": 0.02, "sac": 0.01, "multipolar": 0.015}[algo]  # wall seconds per env step, known by hand
+    cols = ["step", "eval/success_rate", "eval/return", "time_s"] + (
         ["cup/select/zoo:reach-v3", "cup/select/zoo:push-v3", "cup/select/target"] if algo == "cup" else [])
     with (d / "metrics.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         for i, step in enumerate(range(1000, 6000, 1000)):
             succ = float(np.clip(level * (i + 1) / 5 + rng.normal(0, 0.05), 0, 1))
-            row = [step, succ, 100 * succ + rng.normal(0, 5)]
+            row = [step, succ, 100 * succ + rng.normal(0, 5), cost * step]
             if algo == "cup":
                 a = 0.4 * (1 - i / 5)
                 row += [a / 2, a / 2, 1 - a]
@@ -242,4 +269,12 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
     assert agg["iqm"]["cup"]["lo"] <= agg["iqm"]["cup"]["iqm"] <= agg["iqm"]["cup"]["hi"]
     assert agg["iqm"]["cup"]["iqm"] > agg["iqm"]["sac"]["hi"]
     assert "| hammer-v3 | cup | 3 | 5000 |" in md
+    cost = summary["wall_clock"]
+    assert cost["cup"]["s_per_1k_steps"] == pytest.approx(20.0) and cost["cup"]["vs_sac"] == pytest.approx(2.0)
+    assert cost["multipolar"]["vs_sac"] == pytest.approx(1.5) and cost["sac"]["runs"] == 9
+    assert "| cup | 20.0 | 2.00x | 9 |" in md
+    rows = {(t["task"], t["method"]): t for t in summary["table"]}
+    expected_auc = np.mean([read_metrics(root / "main" / "hammer-v3" / "cup" / f"s{s}")[i]["eval/success_rate"]
+                            for s in range(3) for i in range(5)])
+    assert rows[("hammer-v3", "cup")]["auc"] == pytest.approx(expected_auc)
     assert ("rliable not used" in md) != use_rliable

@@ -111,13 +111,78 @@ class PTFConfig:
 
 
 @dataclass
+class HAARConfig:
+    """HAAR (Li et al. 2019), off-policy: a discrete-SAC high level over {sources + one SAC low level};
+    see cuprl.learners.haar and docs/baselines.md."""
+
+    option_every: int = 10
+    """k: env steps between high-level option choices (HAAR: 10-25 steps for 500-step episodes; 10 divides 500)"""
+    high_hidden: tuple[int, ...] | None = None
+    """hidden widths of the high-level Q network (two heads); None: the same as --sac.hidden"""
+    high_lr: float = 3e-4
+    """Adam step of the high-level Q loss (the paper table's 3e-4 for all networks)"""
+    high_alpha_lr: float = 3e-4
+    """Adam step of the high-level temperature"""
+    high_init_temperature: float = 1.0
+    """initial temperature of the high-level Boltzmann policy softmax(Q_high / alpha_high)"""
+    high_target_entropy_ratio: float = 0.5
+    """high-level target entropy = ratio * log(number of options) (discrete SAC uses 0.98: about uniform)"""
+    high_learn_temperature: bool = True
+    """learn alpha_high toward the target entropy; false keeps it at --haar.high-init-temperature"""
+    low_level_data: Literal["own", "all"] = "own"
+    """transitions the low-level critic learns from: own = only those it acted in (HAAR: a skill learns from its
+    own windows); all = every transition, with the auxiliary reward of the option that acted"""
+    env_reward_weight: float = 0.0
+    """low-level reward = r_aux + this * env reward (HAAR: auxiliary reward only, 0)"""
+
+    def __post_init__(self) -> None:
+        if self.high_hidden is not None:  # a list from config.json
+            self.high_hidden = tuple(self.high_hidden)
+
+
+@dataclass
+class MAMBAConfig:
+    """MAMBA (Cheng et al. 2020), on-policy; docs/baselines.md. Fields owned by learners/mamba.py."""
+
+    lam: float = 0.9
+    """lambda of the max-baseline advantage (paper and code: 0.9)"""
+    gamma: float = 0.99
+    """discount of the advantage and of the sources' value functions (code: 1.0 with horizon 1000)"""
+    batch_steps: int = 4_000
+    """env transitions (roll-ins and roll-outs) collected per iteration (code: 8 rollouts of <= 1000 steps)"""
+    policy_hidden: tuple[int, ...] = (128, 128)
+    """hidden widths of the learner's TanhGaussianActor (code: policy_units (128, 128))"""
+    value_hidden: tuple[int, ...] = (256, 256)
+    """hidden widths of each source's value function V_k (code: value_units (256, 256))"""
+    init_log_std: float = -1.0
+    """initial log-std of the learner (code: init_lstd -1)"""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the PPO epochs (code: 1e-3 for one vanilla-PG Adam step per iteration)"""
+    ppo_epochs: int = 10
+    """passes over each batch; 1 epoch with minibatch >= batch is one vanilla policy-gradient step"""
+    minibatch: int = 500
+    clip: float = 0.2
+    """PPO ratio clip epsilon"""
+    normalize_advantage: bool = True
+    value_lr: float = 1e-3
+    value_updates: int = 200
+    """minibatch gradient steps per V_k per iteration, on that source's roll-out buffer"""
+    value_batch: int = 256
+    value_buffer_steps: int = 50_000
+    """roll-out states kept per source for its V_k (code: the last 100 iterations' roll-outs)"""
+
+    def __post_init__(self) -> None:
+        self.policy_hidden, self.value_hidden = tuple(self.policy_hidden), tuple(self.value_hidden)
+
+
+@dataclass
 class TrainConfig:
     """One training run of SAC or CUP on one task."""
 
     task: str = "push-wall-v3"
     """Meta-World v3 task name (push-wall-v3) or any Gymnasium id with a Box action space"""
-    algo: Literal["sac", "cup", "multipolar", "ptf"] = "sac"
-    """sac; cup; or the baselines multipolar, ptf (docs/baselines.md); all but sac need --sources"""
+    algo: Literal["sac", "cup", "multipolar", "ptf", "haar", "mamba"] = "sac"
+    """sac; cup; or the baselines multipolar, ptf, haar, mamba (docs/baselines.md); all but sac need --sources"""
     preset: Literal["cpu", "paper"] = "cpu"
     """which preset filled the defaults (set with --preset; recorded in config.json)"""
     steps: int = 200_000
@@ -152,6 +217,8 @@ class TrainConfig:
     cup: CUPConfig = field(default_factory=CUPConfig)
     multipolar: MultipolarConfig = field(default_factory=MultipolarConfig)
     ptf: PTFConfig = field(default_factory=PTFConfig)
+    haar: HAARConfig = field(default_factory=HAARConfig)
+    mamba: MAMBAConfig = field(default_factory=MAMBAConfig)
 
     def source_specs(self) -> list[str]:
         return [s for item in self.sources for s in item.split(",") if s.strip()]
@@ -203,5 +270,7 @@ def from_dict(d: dict) -> TrainConfig:
     multipolar = MultipolarConfig(**d.pop("multipolar", {}))
     ptf_d = d.pop("ptf", {})
     ptf = PTFConfig(**{**ptf_d, "option_hidden": tuple(ptf_d.get("option_hidden", PTFConfig().option_hidden))})
+    haar = HAARConfig(**d.pop("haar", {}))
+    mamba = MAMBAConfig(**d.pop("mamba", {}))
     d["sources"] = tuple(d.get("sources", ()))
-    return TrainConfig(**d, sac=sac, cup=cup, multipolar=multipolar, ptf=ptf)
+    return TrainConfig(**d, sac=sac, cup=cup, multipolar=multipolar, ptf=ptf, haar=haar, mamba=mamba)

@@ -27,6 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="hyper-parameter preset (default cpu)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (default: the preset's)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per method, 0..N-1 (default 6, as in the paper)")
+    p.add_argument("--tasks", default=None,
+                   help="comma-separated targets replacing the experiment's own (e.g. push-wall-v3,pick-place-wall-v3)")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated method columns to keep (e.g. cup,sac; --dry-run lists them)")
+    p.add_argument("--eval-every", type=int, default=None,
+                   help="env steps between evaluations (default: the preset's)")
     p.add_argument("--device", default="cpu", help="torch device of every run, e.g. cuda (default cpu)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=None,
                    help="network compute precision (default: the preset's, fp32); bf16 = autocast")
@@ -36,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="skip recording sources' expected advantage along an episode when a CUP run finishes")
     p.add_argument("--dry-run", action="store_true", help="list the runs and what a sweep would do, train nothing")
     p.set_defaults(func=run)
+
+
+def _split(value: str | None) -> list[str] | None:
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers <= 0:
         raise CuprlError(f"--workers must be positive, got {args.workers}")
     runs = expand(args.name, out=args.out, preset_name=args.preset, steps=args.steps, seeds=args.seeds,
-                  device=args.device, precision=args.precision)
+                  device=args.device, precision=args.precision, tasks=_split(args.tasks),
+                  methods=_split(args.methods), eval_every=args.eval_every)
     if args.dry_run:
         from cuprl.experiments.sweep import plan
 

@@ -54,6 +54,8 @@ class Variant:
     sources: tuple[str, ...] = ()
     cup: dict = field(default_factory=dict)
     """CUPConfig fields to override (beta1, beta2, ...)"""
+    sac: dict = field(default_factory=dict)
+    """SACConfig fields to override (init_temperature, ...)"""
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,16 @@ def _hyperparam_variants() -> tuple[Variant, ...]:
     return tuple(out)
 
 
+def _guided_variants() -> tuple[Variant, ...]:
+    # As `cuprl demo`: every arm starts at temperature 0.1. At SAC's usual 1.0 the -alpha*log(pi) term of
+    # Eq. 7 makes the narrow zoo sources lose to the target almost everywhere early on, so the guidance
+    # is the target policy and acting with it would change nothing (docs/design.md).
+    low = {"init_temperature": 0.1}
+    return (Variant("cup", "cup", MAIN_SOURCES, sac=low),
+            Variant("cup-ge0.5", "cup", MAIN_SOURCES, {"guided_exploration": 0.5}, sac=low),
+            Variant("sac", "sac", sac=low))
+
+
 def _cup_and_sac() -> tuple[Variant, ...]:
     return (Variant("cup", "cup", MAIN_SOURCES), Variant("sac", "sac"))
 
@@ -153,6 +165,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                    "(beta1 30): beta1*beta2 from 0.045 to 0.9", (ABLATION_TARGET,), _hyperparam_variants),
         Experiment("push-on-push", "CUP on its own source task push-v3 (sources reach/push/pick-place): how often "
                    "the push source is picked", ("push-v3",), _cup_and_sac),
+        Experiment("guided-exploration", "beyond the paper: CUP acting with the guidance policy's sample with "
+                   "probability 0.5 (QMP/IOB) vs plain CUP and SAC, all at initial temperature 0.1 (as the "
+                   "demo), on hammer and push-wall", ("hammer-v3", "push-wall-v3"), _guided_variants),
         Experiment("harder-tasks", "bin-picking and stick-pull, less related to the sources", HARDER_TARGETS,
                    _cup_and_sac),
     )
@@ -180,6 +195,8 @@ def expand(
     device: str = "cpu",
     precision: str | None = None,
     tasks: Sequence[str] | None = None,
+    methods: Sequence[str] | None = None,
+    eval_every: int | None = None,
     source_map: Callable[[str], str] | None = None,
     configure: Callable[[TrainConfig], TrainConfig] | None = None,
 ) -> list[RunSpec]:
@@ -187,9 +204,14 @@ def expand(
 
     `precision` (fp32 or bf16) is the networks' compute precision, the one SAC setting worth
     changing per machine (bf16 autocast is faster on CPUs with AMX and on recent GPUs).
-    `tasks`, `source_map` (applied to each source spec) and `configure` (applied to each config
-    before its run directory is set) exist so tests can run a real grid on the toy env with tiny
-    networks; a sweep needs none of them. Short budgets clamp the uniform-random phase to a quarter
+    `tasks` replaces the experiment's targets and `methods` keeps only the named method columns
+    (variant names, e.g. cup,sac), so a machine can run part of a grid. `eval_every` overrides the
+    preset's evaluation interval (short runs want more points on their curves).
+    `source_map` (applied to each source spec) and `configure` (applied to each config before its
+    run directory is set) exist so tests can run a real grid on the toy env with tiny networks.
+
+    Runs come seed-major (every task and method at seed 0, then seed 1, ...): a sweep cut short
+    still compares every method at the same seeds. Short budgets clamp the uniform-random phase to a quarter
     of the run and the KL start to half of it (as `cuprl demo` does); at the presets' own budgets
     these clamps never bind.
     """
@@ -205,10 +227,23 @@ def expand(
         seed_list = list(seeds)
     if steps is not None and steps <= 0:
         raise CuprlError(f"--steps must be positive, got {steps}")
+    if eval_every is not None and eval_every <= 0:
+        raise CuprlError(f"--eval-every must be positive, got {eval_every}")
+    variants = exp.variants()
+    if methods is not None:
+        known = [v.name for v in variants]
+        unknown = [m for m in methods if m not in known]
+        if unknown or not methods:
+            raise CuprlError(f"experiment {name!r} has no method {', '.join(map(repr, unknown)) or '(none given)'}; "
+                             f"its methods are {', '.join(known)}")
+        variants = tuple(v for v in variants if v.name in methods)
+    task_list = tuple(tasks) if tasks is not None else exp.tasks
+    if not task_list:
+        raise CuprlError("--tasks needs at least one task")
     runs = []
-    for task in tuple(tasks) if tasks is not None else exp.tasks:
-        for var in exp.variants():
-            for seed in seed_list:
+    for seed in seed_list:
+        for task in task_list:
+            for var in variants:
                 cfg = preset(preset_name, var.algo)
                 total = steps or cfg.steps
                 specs = tuple(source_map(s) if source_map else s for s in var.sources)
@@ -216,7 +251,8 @@ def expand(
                     cfg, task=task, algo=var.algo, steps=total, seed=seed, device=device, sources=specs,
                     progress=False, torch_threads=1, random_steps=min(cfg.random_steps, total // 4),
                     cup=dataclasses.replace(cfg.cup, **{"kl_start": min(cfg.cup.kl_start, total // 2), **var.cup}),
-                    sac=dataclasses.replace(cfg.sac, precision=precision or cfg.sac.precision),
+                    sac=dataclasses.replace(cfg.sac, **{"precision": precision or cfg.sac.precision, **var.sac}),
+                    eval_every=eval_every or cfg.eval_every,
                 )
                 if configure is not None:
                     cfg = configure(cfg)

@@ -194,6 +194,26 @@ def final_scores(groups: dict[str, dict[str, list[RunRecord]]], key: str = SUCCE
     return dict(scores), at
 
 
+def wall_clock(groups: dict[str, dict[str, list[RunRecord]]]) -> dict[str, dict[str, float]]:
+    """Per method: mean wall-clock seconds per 1000 env steps (time_s over steps at each run's last row,
+    evaluations included) across its runs, and the ratio to SAC's on the same tasks when SAC ran."""
+    per: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for task, by in groups.items():
+        for label, recs in by.items():
+            for r in recs:
+                t, n = r.rows[-1].get("time_s", math.nan), r.last_step
+                if n > 0 and math.isfinite(t):
+                    per[label][task].append(1000.0 * t / n)
+    sac = {task: float(np.mean(v)) for task, v in per.get("sac", {}).items()}
+    out = {}
+    for label, by_task in per.items():
+        cost = float(np.mean([c for v in by_task.values() for c in v]))
+        common = [t for t in by_task if t in sac]
+        ratio = float(np.mean([np.mean(by_task[t]) / sac[t] for t in common])) if common else math.nan
+        out[label] = {"s_per_1k_steps": cost, "vs_sac": ratio, "runs": sum(len(v) for v in by_task.values())}
+    return out
+
+
 def score_matrix(per_task: dict[str, np.ndarray], tasks: Sequence[str]) -> np.ndarray:
     """(runs x tasks) with the first k seeds of every task, k the fewest any task has (rliable's layout)."""
     k = min(len(per_task[t]) for t in tasks)
@@ -377,18 +397,23 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | N
     md += ["## Final success per task", "",
            "Mean over seeds at the last step every run of the task logged, with a 95% percentile-bootstrap CI "
            "across seeds.", "",
-           "| task | method | seeds | at step | success | 95% CI | return |", "|---|---|---|---|---|---|---|"]
+           "AUC is the success rate averaged over every evaluation up to that step (mean over seeds): at short "
+           "budgets it separates methods whose final success is still 0.", "",
+           "| task | method | seeds | at step | success | 95% CI | AUC | return |", "|---|---|---|---|---|---|---|---|"]
     table = []
     for task, by in groups.items():
         for label in by:
             s = scores[label][task]
             lo, hi = stats.percentile_bootstrap_ci(s, rng=rng)
             ret = float(np.nanmean(returns[label][task]))
+            auc = float(np.nanmean([np.nanmean([v for k, v in r.series(SUCCESS).items() if k <= at[task]])
+                                    for r in by[label]]))
             table.append({"task": task, "method": label, "algo": algo_of[label], "seeds": int(len(s)),
-                          "at_step": at[task], "success": float(np.nanmean(s)), "lo": lo, "hi": hi, "return": ret})
+                          "at_step": at[task], "success": float(np.nanmean(s)), "lo": lo, "hi": hi, "auc": auc,
+                          "return": ret})
             ci = f"[{_fmt(lo)}, {_fmt(hi)}]" if len(s) > 1 else "- (1 seed)"
             md.append(f"| {task} | {label} | {len(s)} | {at[task]} | {_fmt(float(np.nanmean(s)))} | {ci} | "
-                      f"{_fmt(ret, 1)} |")
+                      f"{_fmt(auc)} | {_fmt(ret, 1)} |")
     md += ["", "## Success rate during training", "", f"![success rate]({rel(figures['success'])})", "",
            "## Return during training", "", f"![return]({rel(figures['return'])})", "",
            "## Aggregate over tasks", "",
@@ -406,6 +431,15 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | N
         md += [f"| {m} | {_fmt(r['poi'])} | [{_fmt(r['lo'])}, {_fmt(r['hi'])}] | {r['tasks']} |"
                for m, r in agg["poi"].items()]
         md += ["", f"![probability of improvement]({rel(figures['poi'])})", ""]
+    cost = wall_clock(groups)
+    md += ["## Wall-clock per env step", "",
+           "Seconds per 1000 env steps (a run's `time_s` over its steps at its last row, evaluations and updates "
+           "included), mean over runs; the ratio to SAC is taken task by task, then averaged. Runs that shared a "
+           "machine with other runs also measure that sharing.", "",
+           "| method | s / 1000 steps | vs SAC | runs |", "|---|---|---|---|"]
+    md += [f"| {m} | {_fmt(cost[m]['s_per_1k_steps'], 1)} | {_fmt(cost[m]['vs_sac'])}x | {cost[m]['runs']} |"
+           for m in labels if m in cost]
+    md += [""]
     md += ["## CUP's guidance selection over training", ""]
     if selection:
         md += ["Fraction of sampled states whose guidance is each candidate (mean over seeds).", ""]
@@ -424,7 +458,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | N
     report = out / "report.md"
     report.write_text("\n".join(md) + "\n")
     summary = {"runs": len(runs), "tasks": list(groups), "methods": labels, "reference": ref, "table": table,
-               "aggregate": agg, "figures": sorted(rel(p) for p in out.rglob("*.png")), "notices": notices}
+               "aggregate": agg, "wall_clock": cost, "figures": sorted(rel(p) for p in out.rglob("*.png")),
+               "notices": notices}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     console.print(f"report: {report} ({len(summary['figures'])} figures, {len(runs)} runs)", highlight=False)
     return report

@@ -1,4 +1,4 @@
-"""Learners: SAC, CUP on top of it, and the baselines MULTIPOLAR and PTF on the same SAC machinery.
+"""Learners: SAC, CUP on top of it, and the baselines MULTIPOLAR, PTF and HAAR on the same SAC machinery.
 
 `make_learner` picks one from a TrainConfig.
 """
@@ -7,17 +7,23 @@ from __future__ import annotations
 
 from cuprl.config import TrainConfig
 from cuprl.learners.cup import CUPLearner
+from cuprl.learners.haar import HAARLearner
 from cuprl.learners.multipolar import MultipolarLearner
 from cuprl.learners.ptf import PTFLearner
 from cuprl.learners.sac import SACLearner
 from cuprl.sources.base import SourcePolicy
 
-ALGOS = ("sac", "cup", "multipolar", "ptf")
-SOURCE_ALGOS = ("cup", "multipolar", "ptf")
+ALGOS = ("sac", "cup", "multipolar", "ptf", "haar", "mamba")
+SOURCE_ALGOS = ("cup", "multipolar", "ptf", "haar", "mamba")
 """algorithms that reuse source policies (they need --sources)"""
 
 
 def make_learner(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> SACLearner:
+    if cfg.algo == "mamba":
+        raise ValueError(
+            "mamba is on-policy and has no SAC-family learner: train it with cuprl.training.loop.train "
+            "(which runs cuprl.training.onpolicy.OnPolicyTrainer); its pieces are in cuprl.learners.mamba"
+        )
     if cfg.algo == "sac":
         return SACLearner(obs_dim, act_dim, cfg.sac, cfg.device)
     if cfg.algo == "cup":
@@ -28,7 +34,12 @@ def make_learner(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[Sou
         )
     if cfg.algo == "ptf":
         return PTFLearner(obs_dim, act_dim, cfg.sac, cfg.ptf, sources, cfg.device, seed=cfg.seed)
+    if cfg.algo == "haar":
+        return HAARLearner(obs_dim, act_dim, cfg.sac, cfg.haar, sources, cfg.device, seed=cfg.seed)
     raise ValueError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(ALGOS)}")
 
 
-__all__ = ["ALGOS", "SOURCE_ALGOS", "CUPLearner", "MultipolarLearner", "PTFLearner", "SACLearner", "make_learner"]
+__all__ = [
+    "ALGOS", "SOURCE_ALGOS", "CUPLearner", "HAARLearner", "MultipolarLearner", "PTFLearner", "SACLearner",
+    "make_learner",
+]

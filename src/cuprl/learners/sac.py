@@ -11,12 +11,17 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from cuprl.config import SACConfig
 from cuprl.policies.networks import QEnsemble, TanhGaussianActor
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 # ----- loss pieces (Eq. 3) ----------------------------------------------------------------------
@@ -111,6 +116,21 @@ class SACLearner:
         and may update per-env collection state (PTF's active option). SAC: nothing.
         """
         return {}
+
+    def behaviour_action(
+        self, obs: torch.Tensor, action: torch.Tensor, extras: dict[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """The action executed in the env, given the policy's sample `action` at `obs` and that step's
+        `source_outputs` (`extras`); not called during the uniform-random warm-up. HAAR runs the active
+        option here. SAC: `action` itself."""
+        return action
+
+    def eval_policy(self) -> Callable[[np.ndarray], np.ndarray]:
+        """The policy function (numpy obs -> numpy action) the trainer evaluates; it may also have
+        `observe_done(done)`, which `evaluate` calls after each step. SAC: the actor's deterministic action."""
+        from cuprl.training.evaluate import actor_policy  # late: training imports the learners
+
+        return actor_policy(self.actor, self.device)
 
     def policy_card(self) -> dict:
         """Entries added to the exported policy's card (a learner whose policy is not a plain

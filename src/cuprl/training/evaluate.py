@@ -51,9 +51,12 @@ def evaluate(
     returns: list[float] = []
     successes: list[float] = []
     obs = pool.reset()
+    observe_done = getattr(policy, "observe_done", None)  # a policy with per-episode state (HAAR's hierarchy)
     try:
         while len(returns) < episodes:
-            _, _, _, _, obs, finished = pool.step(policy(obs))
+            _, _, terminated, truncated, obs, finished = pool.step(policy(obs))
+            if observe_done is not None:
+                observe_done(np.logical_or(terminated, truncated))
             for ep in finished[: episodes - len(returns)]:
                 returns.append(float(ep.ret))
                 successes.append(float(ep.success))

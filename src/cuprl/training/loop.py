@@ -29,7 +29,7 @@ from cuprl.policies.export import save_policy
 from cuprl.sources.base import SourcePolicy
 from cuprl.sources.specs import load_sources
 from cuprl.training.buffer import ReplayBuffer
-from cuprl.training.evaluate import actor_policy, evaluate
+from cuprl.training.evaluate import evaluate
 from cuprl.training.rundir import (
     MetricsCSV,
     latest_checkpoint,
@@ -71,6 +71,27 @@ def validate_config(cfg: TrainConfig, sources_given: bool = False) -> None:
 
 def default_run_dir(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.task}-{cfg.algo}-s{cfg.seed}"
+
+
+def prepare_run_dir(cfg: TrainConfig, d: Path) -> None:
+    """Refuse to overwrite a run without --resume, or to resume with changed settings; create `d`.
+    Shared by the off-policy Trainer and the on-policy trainer (cuprl.training.onpolicy)."""
+    has_run = (d / "config.json").exists() or latest_checkpoint(d) is not None
+    if has_run and not cfg.resume:
+        raise CuprlError(
+            f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
+        )
+    if cfg.resume and has_run:
+        saved = read_config(d)["config"]
+        now, defaults = to_dict(cfg), to_dict(TrainConfig())
+        # a section added to TrainConfig after the run was made (e.g. `ptf`) counts as its default
+        diff = sorted(
+            k for k in now
+            if k not in RESUMABLE_CHANGES and json.dumps(now[k]) != json.dumps(saved.get(k, defaults[k]))
+        )
+        if diff:
+            raise CuprlError(f"cannot resume {d}: these settings differ from the saved run: {', '.join(diff)}")
+    d.mkdir(parents=True, exist_ok=True)
 
 
 class Trainer:
@@ -140,23 +161,7 @@ class Trainer:
         return self.cfg.checkpoint_every or self.cfg.eval_every
 
     def _prepare_run_dir(self) -> None:
-        d = self.run_dir
-        has_run = (d / "config.json").exists() or latest_checkpoint(d) is not None
-        if has_run and not self.cfg.resume:
-            raise CuprlError(
-                f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
-            )
-        if self.cfg.resume and has_run:
-            saved = read_config(d)["config"]
-            now, defaults = to_dict(self.cfg), to_dict(TrainConfig())
-            # a section added to TrainConfig after the run was made (e.g. `ptf`) counts as its default
-            diff = sorted(
-                k for k in now
-                if k not in RESUMABLE_CHANGES and json.dumps(now[k]) != json.dumps(saved.get(k, defaults[k]))
-            )
-            if diff:
-                raise CuprlError(f"cannot resume {d}: these settings differ from the saved run: {', '.join(diff)}")
-        d.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(self.cfg, self.run_dir)
 
     # ----- checkpoint -------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
@@ -217,6 +222,7 @@ class Trainer:
                 if guided.any():
                     g = self.learner.guided_action(obs_t, extras["source_mean"], extras["source_log_std"])
                     action_t = torch.where(guided[:, None], g, action_t)
+            action_t = self.learner.behaviour_action(obs_t, action_t, extras)  # HAAR: the active option acts
             action = action_t.cpu().numpy()
         next_obs, reward, terminated, truncated, obs, finished = self.pool.step(action)
         extras.update(  # a learner's per-step hook (PTF: the active option); SAC and CUP return nothing
@@ -261,7 +267,7 @@ class Trainer:
     def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
         self._check_finite()
         result = evaluate(
-            actor_policy(self.learner.actor, self.device),
+            self.learner.eval_policy(),  # the actor's mean action; HAAR: the hierarchy
             self.cfg.task,
             self.cfg.seed,
             self.cfg.eval_episodes,
@@ -367,4 +373,8 @@ def train(
     on_progress: Callable[[int, dict[str, float]], None] | None = None,
 ) -> dict[str, Any]:
     """Library entry point: train (or resume) one run and return its final evaluation."""
+    if cfg.algo == "mamba":  # on-policy (cuprl.training.onpolicy)
+        from cuprl.training.onpolicy import OnPolicyTrainer
+
+        return OnPolicyTrainer(cfg, sources).run(on_progress)
     return Trainer(cfg, sources).run(on_progress)
