@@ -94,6 +94,33 @@ def prepare_run_dir(cfg: TrainConfig, d: Path) -> None:
     d.mkdir(parents=True, exist_ok=True)
 
 
+def eval_row(step: int, result: Any, elapsed: float, interval_steps: int, interval_time: float,
+             recent_episodes: list[dict]) -> dict[str, float]:
+    """The metrics row every trainer logs at an evaluation: its results, wall time, throughput over
+    the interval, and the training episodes finished since the last one."""
+    row: dict[str, float] = {
+        "step": step,
+        "eval/success_rate": result.success_rate,
+        "eval/return": result.mean_return,
+        "time_s": round(elapsed, 3),
+        "steps_per_s": round(interval_steps / max(interval_time, 1e-9), 2),
+    }
+    if recent_episodes:
+        successes = [e["success"] for e in recent_episodes if not math.isnan(e["success"])]
+        row["train/episode_return"] = float(np.mean([e["return"] for e in recent_episodes]))
+        row["train/success_rate"] = float(np.mean(successes)) if successes else float("nan")
+    return row
+
+
+def log_row(metrics: MetricsCSV, tb: Any, row: dict[str, float]) -> None:
+    """Append `row` to metrics.csv and its finite values to TensorBoard."""
+    metrics.append(row)
+    for k, v in row.items():
+        if k != "step" and math.isfinite(v):
+            tb.add_scalar(k, v, int(row["step"]))
+    tb.flush()
+
+
 class Trainer:
     """One run. `Trainer(cfg).run()` trains, or resumes when cfg.resume is set."""
 
@@ -273,28 +300,11 @@ class Trainer:
             self.cfg.eval_episodes,
             fixed_goals=self.cfg.fixed_goals,
         )
-        row: dict[str, float] = {
-            "step": self.step,
-            "eval/success_rate": result.success_rate,
-            "eval/return": result.mean_return,
-            "time_s": round(self.elapsed, 3),
-            "steps_per_s": round(interval_steps / max(interval_time, 1e-9), 2),
-        }
-        if self.recent_episodes:
-            row["train/episode_return"] = float(np.mean([e["return"] for e in self.recent_episodes]))
-            row["train/success_rate"] = (
-                float(np.nanmean([e["success"] for e in self.recent_episodes]))
-                if not all(math.isnan(e["success"]) for e in self.recent_episodes)
-                else float("nan")
-            )
+        row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
         if self.accum_count:
             row.update({k: float(v) / self.accum_count for k, v in sorted(self.accum.items())})
         row["num_updates"] = self.learner.num_updates
-        self.metrics.append(row)
-        for k, v in row.items():
-            if k != "step" and math.isfinite(v):
-                self.tb.add_scalar(k, v, self.step)
-        self.tb.flush()
+        log_row(self.metrics, self.tb, row)
         self.last_eval = {"step": self.step, "success_rate": result.success_rate, "return": result.mean_return}
         self.accum, self.accum_count, self.recent_episodes = {}, 0, []
         return row

@@ -44,7 +44,7 @@ from cuprl.policies.export import save_policy
 from cuprl.sources.base import SourcePolicy
 from cuprl.sources.specs import load_sources
 from cuprl.training.evaluate import actor_policy, evaluate
-from cuprl.training.loop import ENV_TAG, default_run_dir, prepare_run_dir, validate_config
+from cuprl.training.loop import ENV_TAG, default_run_dir, eval_row, log_row, prepare_run_dir, validate_config
 from cuprl.training.rundir import MetricsCSV, latest_checkpoint, load_checkpoint, save_checkpoint, write_config
 
 SWITCH_TAG, MINIBATCH_TAG = 5, 6
@@ -257,24 +257,10 @@ class OnPolicyTrainer:
         cfg = self.cfg
         result = evaluate(actor_policy(self.learner.actor, self.device), cfg.task, cfg.seed, cfg.eval_episodes,
                           fixed_goals=cfg.fixed_goals)
-        row: dict[str, float] = {
-            "step": self.step,
-            "eval/success_rate": result.success_rate,
-            "eval/return": result.mean_return,
-            "time_s": round(self.elapsed, 3),
-            "steps_per_s": round(interval_steps / max(interval_time, 1e-9), 2),
-        }
-        if self.recent_episodes:
-            successes = [e["success"] for e in self.recent_episodes if not math.isnan(e["success"])]
-            row["train/episode_return"] = float(np.mean([e["return"] for e in self.recent_episodes]))
-            row["train/success_rate"] = float(np.mean(successes)) if successes else float("nan")
+        row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
         row.update({k: float(np.mean(v)) for k, v in sorted(self.accum.items())})
         row["num_updates"] = self.learner.num_updates
-        self.metrics.append(row)
-        for k, v in row.items():
-            if k != "step" and math.isfinite(v):
-                self.tb.add_scalar(k, v, self.step)
-        self.tb.flush()
+        log_row(self.metrics, self.tb, row)
         self.last_eval = {"step": self.step, "success_rate": result.success_rate, "return": result.mean_return}
         self.accum, self.recent_episodes = {}, []
         return row
