@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from doubles import ConstSource
 from torch import nn
 
 from cuprl.config import MultipolarConfig, PTFConfig, SACConfig, TrainConfig
@@ -29,17 +30,6 @@ from cuprl.training.loop import Trainer, train
 from cuprl.training.rundir import latest_checkpoint, read_metrics
 
 TINY = SACConfig(hidden=(16, 16), batch_size=32)
-
-
-class ConstSource(SourcePolicy):
-    """The same pre-tanh Gaussian at every state (obs dim 4, action dim 2, like PointGoal)."""
-
-    def __init__(self, mean, log_std, name):
-        self.m, self.ls, self.name = torch.as_tensor(mean), torch.as_tensor(log_std), name
-        self.observation_dim, self.action_dim = 4, 2
-
-    def distribution(self, obs):
-        return self.m.expand(obs.shape[0], 2).clone(), self.ls.expand(obs.shape[0], 2).clone()
 
 
 class TrainableSource(SourcePolicy):

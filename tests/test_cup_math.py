@@ -3,6 +3,7 @@
 import math
 
 import torch
+from doubles import ConstSource
 from torch import nn
 
 from cuprl.config import CUPConfig, SACConfig
@@ -15,7 +16,6 @@ from cuprl.learners.cup import (
     select_guidance,
 )
 from cuprl.policies.networks import tanh_gaussian_log_prob
-from cuprl.sources.base import SourcePolicy
 
 
 def test_closed_form_kl_matches_monte_carlo_on_tanh_squashed_samples():
@@ -125,15 +125,6 @@ def test_weight_clipped_at_beta2_abs_v_and_zero_for_target():
     torch.testing.assert_close(w, torch.tensor([0.0, 3.0, 9.0, 18.0]))
 
 
-class ConstSource(SourcePolicy):
-    def __init__(self, mean, log_std, name):
-        self.m, self.ls, self.name = mean, log_std, name
-        self.observation_dim, self.action_dim = 3, 2
-
-    def distribution(self, obs):
-        return self.m.expand(obs.shape[0], 2).clone(), self.ls.expand(obs.shape[0], 2).clone()
-
-
 def _cup_batch(learner, b=16):
     obs = torch.randn(b, 3)
     batch = {"obs": obs, "action": torch.rand(b, 2) * 2 - 1, "reward": torch.randn(b), "next_obs": torch.randn(b, 3),
@@ -143,7 +134,7 @@ def _cup_batch(learner, b=16):
 
 
 def test_kl_gradient_reaches_only_the_actor():
-    src = ConstSource(torch.tensor([1.0, -1.0]), torch.tensor([-1.0, -1.0]), "s")
+    src = ConstSource(torch.tensor([1.0, -1.0]), torch.tensor([-1.0, -1.0]), "s", observation_dim=3)
     learner = CUPLearner(3, 2, SACConfig(hidden=(16,)), CUPConfig(kl_start=0, beta2=1.0), [src])
     target_critic = learner.critic_target
     # a target critic that knows the source's action is best, so the source is the guidance
@@ -160,7 +151,7 @@ def test_kl_gradient_reaches_only_the_actor():
 
 
 def test_regularizer_off_before_kl_start_and_selection_sums_to_one():
-    src = ConstSource(torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.0]), "s")
+    src = ConstSource(torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.0]), "s", observation_dim=3)
     learner = CUPLearner(3, 2, SACConfig(hidden=(16,)), CUPConfig(kl_start=100), [src, src.__class__(
         torch.tensor([1.0, 1.0]), torch.tensor([0.0, 0.0]), "t")])
     batch = _cup_batch(learner)
@@ -176,7 +167,7 @@ def test_regularizer_off_before_kl_start_and_selection_sums_to_one():
 def test_cup_pulls_actor_toward_the_better_source():
     """With a critic that knows source 0 is best, CUP's actor steps move the mean toward it."""
     a_star = torch.tensor([0.6, -0.6])
-    good = ConstSource(torch.atanh(a_star), torch.tensor([-1.5, -1.5]), "good")
+    good = ConstSource(torch.atanh(a_star), torch.tensor([-1.5, -1.5]), "good", observation_dim=3)
     learner = CUPLearner(3, 2, SACConfig(hidden=(32,), actor_lr=1e-2), CUPConfig(kl_start=0, beta2=1.0), [good])
     learner.critic_target = PeakCritic(a_star, offsets=(100.0, 100.0))  # |V| large, so the clip is loose
     learner.critic = PeakCritic(a_star, offsets=(0.0, 0.0))
