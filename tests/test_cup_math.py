@@ -58,6 +58,9 @@ class PeakCritic(nn.Module):
         q = -(action - self.a_star).pow(2).sum(-1)
         return torch.stack([q + c for c in self.offsets])
 
+    def evaluate(self, obs, action, dtype=None):  # QEnsemble's forward-only entry, used by CUP's scoring
+        return self(obs, action)
+
 
 def _candidates(batch=4):
     a_star = torch.tensor([0.5, -0.5])

@@ -57,6 +57,12 @@ class CUPConfig:
     """clamp sources' pre-tanh means to +-this (tanh(3) = 0.995); None keeps them raw (see docs/design.md)"""
     score_precision: Literal["fp32", "bf16"] = "fp32"
     """bf16 runs the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost) under autocast"""
+    score_log_prob: Literal["tanh", "gaussian"] = "tanh"
+    """log pi in Eq. (7)'s score: tanh = exact tanh-Gaussian (the paper); gaussian = pre-tanh density without
+    the tanh term, as the authors' code scores sources (docs/design.md)"""
+    preview_every: int = 100
+    """before kl_start, score every N-th update's batch for the logged selection columns only (0: never);
+    its own noise, so training is identical whatever N is"""
 
 
 @dataclass

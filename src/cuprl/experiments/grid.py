@@ -146,6 +146,20 @@ def _guided_variants() -> tuple[Variant, ...]:
             Variant("sac", "sac", sac=low))
 
 
+def _preset_search_variants() -> tuple[Variant, ...]:
+    # The cpu preset's CUP settings, searched on hammer-v3 only (issue: never tune on the evaluation tasks):
+    # initial temperature (SAC's shared setting, searched for SAC too) x the log-density in Eq. 7's score.
+    bf16 = {"score_precision": "bf16"}
+    return (Variant("sac-t1", "sac", sac={"init_temperature": 1.0}),
+            Variant("sac-t0.1", "sac", sac={"init_temperature": 0.1}),
+            Variant("cup-tanh-t0.1", "cup", MAIN_SOURCES, {"score_log_prob": "tanh", **bf16},
+                    {"init_temperature": 0.1}),
+            Variant("cup-gauss-t0.1", "cup", MAIN_SOURCES, {"score_log_prob": "gaussian", **bf16},
+                    {"init_temperature": 0.1}),
+            Variant("cup-gauss-t1", "cup", MAIN_SOURCES, {"score_log_prob": "gaussian", **bf16},
+                    {"init_temperature": 1.0}))
+
+
 def _cup_and_sac() -> tuple[Variant, ...]:
     return (Variant("cup", "cup", MAIN_SOURCES), Variant("sac", "sac"))
 
@@ -168,6 +182,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("guided-exploration", "beyond the paper: CUP acting with the guidance policy's sample with "
                    "probability 0.5 (QMP/IOB) vs plain CUP and SAC, all at initial temperature 0.1 (as the "
                    "demo), on hammer and push-wall", ("hammer-v3", "push-wall-v3"), _guided_variants),
+        Experiment("preset-search", "the cpu preset's CUP and SAC settings (initial temperature, Eq. 7's "
+                   "log-density) searched on hammer-v3", ("hammer-v3",), _preset_search_variants),
         Experiment("harder-tasks", "bin-picking and stick-pull, less related to the sources", HARDER_TARGETS,
                    _cup_and_sac),
     )

@@ -16,11 +16,14 @@ Deviations from the paper / the authors' code (each a CUPConfig field; see docs/
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
+
 import torch
 
 from cuprl.config import CUPConfig, SACConfig
 from cuprl.learners.sac import SACLearner
-from cuprl.policies.networks import QEnsemble, tanh_gaussian_log_prob
+from cuprl.policies.networks import LOG_SQRT_2PI, tanh_log_det
 from cuprl.sources.base import SourcePolicy
 
 TARGET = "target"
@@ -28,31 +31,41 @@ TARGET = "target"
 
 # ----- the paper's pieces ------------------------------------------------------------------------
 def candidate_scores(
-    critic_target: QEnsemble,
+    q_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     obs: torch.Tensor,
     means: torch.Tensor,
     log_stds: torch.Tensor,
     alpha: torch.Tensor,
     num_samples: int,
     reduce: str = "max",
+    log_prob: str = "tanh",
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """Eq. (7) ("approximatepi"), the quantity under the argmax: for every state and candidate c,
 
         score(s, c) = E_{a ~ pi_c(.|s)} [ Qhat(s, a) - alpha * log pi_c(a|s) ],
 
     estimated with `num_samples` actions per candidate (appendix: 3). Qhat is the target critic
-    with its heads combined by `reduce` (appendix: max, "bolder exploration").
+    `q_fn(obs, action) -> (heads, *batch)` with its heads combined by `reduce` (appendix: max,
+    "bolder exploration").
+    `log_prob`: "tanh" scores every sample with the exact tanh-Gaussian log pi (the paper);
+    "gaussian" is the authors' code: the pre-tanh Gaussian density without the tanh log-det term,
+    except for the target's (last column's) first sample, which their code scores exactly.
     obs (B, D); means, log_stds (B, C, A) pre-tanh. Returns (B, C). One batched critic call.
     """
-    k = num_samples
-    batch, num_cand, _ = means.shape
-    eps = torch.randn((k, *means.shape), device=means.device, dtype=means.dtype)
+    eps = torch.randn((num_samples, *means.shape), device=means.device, dtype=means.dtype, generator=generator)
     u = means + log_stds.exp() * eps  # (k, B, C, A)
-    log_prob = tanh_gaussian_log_prob(u, means, log_stds)  # (k, B, C)
-    obs_rep = obs[None, :, None, :].expand(k, batch, num_cand, obs.shape[-1])
-    q_heads = critic_target(obs_rep, torch.tanh(u)).float()  # (heads, k, B, C)
+    lp = (-0.5 * eps.pow(2) - log_stds - LOG_SQRT_2PI).sum(-1)  # (k, B, C) pre-tanh Gaussian log-density
+    if log_prob == "tanh":
+        lp = lp - tanh_log_det(u).sum(-1)
+    elif log_prob == "gaussian":
+        lp[0, :, -1] = lp[0, :, -1] - tanh_log_det(u[0, :, -1]).sum(-1)
+    else:
+        raise ValueError(f"log_prob must be 'tanh' or 'gaussian', got {log_prob!r}")
+    obs_rep = obs[None, :, None, :].expand(*u.shape[:-1], obs.shape[-1])
+    q_heads = q_fn(obs_rep, torch.tanh(u)).float()  # (heads, k, B, C)
     q = {"max": q_heads.max(0).values, "min": q_heads.min(0).values, "mean": q_heads.mean(0)}[reduce]
-    return (q - alpha * log_prob.float()).mean(0)
+    return (q - alpha * lp.float()).mean(0)
 
 
 def select_guidance(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,17 +159,19 @@ class CUPLearner(SACLearner):
         source_log_std: torch.Tensor,
         target_mean: torch.Tensor,
         target_log_std: torch.Tensor,
+        generator: torch.Generator | None = None,
     ) -> dict[str, torch.Tensor]:
         """Score all candidates, pick the guidance per state, and weight it (Eqs. 7 and 12)."""
         means = torch.cat([source_mean, target_mean.detach().unsqueeze(1)], dim=1)
         log_stds = torch.cat([source_log_std, target_log_std.detach().unsqueeze(1)], dim=1)
-        bf16 = self.cup.score_precision == "bf16"
-        with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+        dtype = torch.bfloat16 if self.cup.score_precision == "bf16" else torch.float32
+        with torch.no_grad():
             scores = candidate_scores(
-                self.critic_target, obs, means, log_stds, self.alpha, self.cup.num_samples, self.cup.critic_reduce
+                partial(self.critic_target.evaluate, dtype=dtype), obs, means, log_stds, self.alpha,
+                self.cup.num_samples, self.cup.critic_reduce, self.cup.score_log_prob, generator,
             )
-            index, ea = select_guidance(scores)
-            weight = regularization_weight(ea, scores[:, -1], self.cup.beta1, self.cup.beta2)
+        index, ea = select_guidance(scores)
+        weight = regularization_weight(ea, scores[:, -1], self.cup.beta1, self.cup.beta2)
         rows = torch.arange(obs.shape[0], device=obs.device)
         return {
             "index": index,
@@ -167,25 +182,37 @@ class CUPLearner(SACLearner):
             "log_std": log_stds[rows, index],
         }
 
+    def selection_info(self, g: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Logged per update: the share of states guided by each candidate, mean EA and weight."""
+        select = torch.nn.functional.one_hot(g["index"], len(self.candidate_names)).float().mean(0)
+        info = {f"cup/select/{name}": select[i] for i, name in enumerate(self.candidate_names)}
+        info.update({"cup/ea": g["ea"].mean(), "cup/weight": g["weight"].mean()})
+        return info
+
     def actor_regularizer(self, batch, mean, log_std):
+        """beta_s * KL(pi_target || pi_guidance), averaged over the batch (Eq. 11), from kl_start on.
+
+        Before kl_start nothing is scored (as in the authors' code): the KL is off, so scoring would
+        be thrown away. With `cup.preview_every` = N > 0 every N-th update still scores the batch for
+        the selection columns only, with its own noise generator, so training is the same either way.
+        """
+        zero = torch.zeros((), device=self.device)
+        if self.env_step < self.cup.kl_start:
+            info = {"cup/active": zero}
+            every = self.cup.preview_every
+            if every > 0 and self.num_updates % every == 0:
+                gen = torch.Generator(device=self.device).manual_seed(self.num_updates)
+                g = self.guidance(batch["obs"], batch["source_mean"], batch["source_log_std"], mean, log_std, gen)
+                info.update(self.selection_info(g))
+            return zero, info
         g = self.guidance(batch["obs"], batch["source_mean"], batch["source_log_std"], mean, log_std)
         if self.cup.kl_form == "exact":
             kl = gaussian_kl(mean, log_std, g["mean"], g["log_std"])
         else:
             kl = authors_kl(mean, log_std, g["mean"], g["log_std"], len(self.candidate_names))
-        active = float(self.env_step >= self.cup.kl_start)
-        reg = active * (g["weight"] * kl).mean()
-        select = torch.nn.functional.one_hot(g["index"], len(self.candidate_names)).float().mean(0)
-        info = {f"cup/select/{name}": select[i] for i, name in enumerate(self.candidate_names)}
-        info.update(
-            {
-                "cup/ea": g["ea"].mean(),
-                "cup/weight": g["weight"].mean(),
-                "cup/kl": kl.detach().mean(),
-                "cup/active": torch.tensor(active),
-            }
-        )
-        return reg, info
+        info = self.selection_info(g)
+        info.update({"cup/kl": kl.detach().mean(), "cup/active": torch.ones((), device=self.device)})
+        return (g["weight"] * kl).mean(), info
 
     @torch.no_grad()
     def guided_action(self, obs: torch.Tensor, source_mean: torch.Tensor, source_log_std: torch.Tensor) -> torch.Tensor:

@@ -30,8 +30,12 @@ def tanh_gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.T
     2 * (log 2 - u - softplus(-2u)).
     """
     gauss = -0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - LOG_SQRT_2PI
-    log_det = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
-    return (gauss - log_det).sum(-1)
+    return (gauss - tanh_log_det(u)).sum(-1)
+
+
+def tanh_log_det(u: torch.Tensor) -> torch.Tensor:
+    """log |d tanh(u) / du| = log(1 - tanh(u)^2) per element, computed stably as 2 (log 2 - u - softplus(-2u))."""
+    return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
 
 
 def sample_tanh_gaussian(
@@ -112,3 +116,21 @@ class QEnsemble(nn.Module):
         batch_shape = x.shape[:-1]
         x = x.reshape(1, -1, x.shape[-1]).expand(self.num_heads, -1, -1)
         return self.net(x).reshape(self.num_heads, *batch_shape)
+
+    @torch.no_grad()
+    def evaluate(self, obs: torch.Tensor, action: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """`forward` without autograd, for large forward-only passes (CUP's candidate scoring).
+
+        Computes in `dtype` with weights cast once per call and ReLUs in place: bf16 runs the matmuls
+        on AMX units where the CPU has them (~7x fp32 here) with none of autocast's per-op casts.
+        fp32 gives exactly `forward`'s values. Returns float32 (num_heads, *batch).
+        """
+        x = torch.cat([obs, action], dim=-1).to(dtype)
+        batch_shape = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.num_heads, -1, -1)
+        for layer in self.net:
+            if isinstance(layer, EnsembleLinear):
+                x = torch.baddbmm(layer.bias.to(dtype), x, layer.weight.to(dtype))
+            else:
+                x = x.relu_()
+        return x.float().reshape(self.num_heads, *batch_shape)

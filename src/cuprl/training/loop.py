@@ -33,65 +33,211 @@ from cuprl.training.evaluate import evaluate
 from cuprl.training.rundir import (
     MetricsCSV,
     latest_checkpoint,
-    load_checkpoint,
+    load_resumable_checkpoint,
     read_config,
     save_checkpoint,
     write_config,
 )
 
 ENV_TAG, ACTION_TAG, BUFFER_TAG = 1, 3, 4
-# Fields that may change when a run is resumed; any other difference is refused.
-RESUMABLE_CHANGES = {"steps", "resume", "progress", "device", "torch_threads", "run_dir", "eval_episodes"}
+# Fields that may change when a run is resumed (applied, and recorded in config.json under "resumes");
+# any other difference is refused. Dotted names are fields of a section. Everything here changes how
+# far the run goes, how it is watched, where it runs or the optimisers' step sizes; nothing changes
+# what was collected or the shape of any network or buffer.
+RESUMABLE_CHANGES = {
+    "steps", "resume", "progress", "device", "torch_threads", "run_dir",
+    "eval_every", "eval_episodes", "checkpoint_every",
+    "sac.actor_lr", "sac.critic_lr", "sac.alpha_lr",
+    "ptf.option_lr", "ptf.termination_lr",
+    "haar.high_lr", "haar.high_alpha_lr",
+    "mamba.policy_lr", "mamba.value_lr",
+}
+# optimiser attribute of a learner -> the config field holding its learning rate
+_OPTIMIZER_LR = {
+    "critic_opt": "sac.critic_lr", "alpha_opt": "sac.alpha_lr",
+    "option_q_opt": "ptf.option_lr", "option_beta_opt": "ptf.termination_lr",
+    "high_opt": "haar.high_lr", "high_alpha_opt": "haar.high_alpha_lr",
+}
+_TMP_NAMES = ("config.json", "metrics.csv", "policy.json", "policy.safetensors")
 
 
 def validate_config(cfg: TrainConfig, sources_given: bool = False) -> None:
-    """One-line CuprlErrors for values no run can use."""
+    """One-line CuprlErrors for values no run can use (cuprl.validation has every check)."""
+    from cuprl.validation import validate_train_config
+
     validate_task(cfg.task)
-    positive = {
-        "steps": cfg.steps,
-        "num_envs": cfg.num_envs,
-        "eval_every": cfg.eval_every,
-        "eval_episodes": cfg.eval_episodes,
-        "buffer_size": cfg.buffer_size,
-        "sac.batch_size": cfg.sac.batch_size,
-        "cup.num_samples": cfg.cup.num_samples,
-    }
-    for name, value in positive.items():
-        if value <= 0:
-            raise CuprlError(f"--{name.replace('_', '-')} must be a positive integer, got {value}")
-    if cfg.updates_per_iteration < 0 or cfg.random_steps < 0:
-        raise CuprlError("--updates-per-iteration and --random-steps must be >= 0")
-    if not 0.0 <= cfg.cup.guided_exploration <= 1.0:
-        raise CuprlError(f"--cup.guided-exploration is a probability in [0, 1], got {cfg.cup.guided_exploration}")
+    validate_train_config(cfg)
     if cfg.algo in SOURCE_ALGOS and not (cfg.source_specs() or sources_given):
         raise CuprlError(f"--algo {cfg.algo} needs --sources (e.g. --sources zoo:reach-v3,zoo:push-v3)")
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise CuprlError(f"--device {cfg.device} requested but CUDA is not available; use --device cpu")
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.task}-{cfg.algo}-s{cfg.seed}"
 
 
-def prepare_run_dir(cfg: TrainConfig, d: Path) -> None:
-    """Refuse to overwrite a run without --resume, or to resume with changed settings; create `d`.
+def _flatten(d: dict, defaults: dict, prefix: str = "") -> dict[str, Any]:
+    """{"sac": {"gamma": 0.99}} -> {"sac.gamma": 0.99}; keys missing from `d` take `defaults`
+    (a section or field added to TrainConfig after the run was made counts as its default)."""
+    out: dict[str, Any] = {}
+    for k, default in defaults.items():
+        v = d.get(k, default) if isinstance(d, dict) else default
+        if isinstance(default, dict):
+            out.update(_flatten(v if isinstance(v, dict) else {}, default, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def config_differences(now: dict, saved: dict) -> list[tuple[str, Any, Any]]:
+    """(dotted field, value now, saved value) for every field of two config dicts that differs."""
+    defaults = to_dict(TrainConfig())
+    a, b = _flatten(now, defaults), _flatten(saved, defaults)
+    return [(k, a[k], b[k]) for k in sorted(a) if json.dumps(a[k]) != json.dumps(b[k])]
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return " ".join(map(str, value)) or "(none)"
+    return str(value)
+
+
+def _check_writable(d: Path) -> None:
+    """`d` (or, when it does not exist yet, the folder it would be made in) is a writable folder."""
+    if d.exists() and not d.is_dir():
+        raise CuprlError(f"--run-dir {d} exists and is not a directory; choose another --run-dir")
+    probe = d
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise CuprlError(f"--run-dir {d}: {probe} is a file, not a directory; choose another --run-dir")
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise CuprlError(f"--run-dir {d}: cannot write in {probe} ({e.strerror}); choose a writable --run-dir") \
+            from None
+
+
+def _remove_stale_temp_files(d: Path) -> None:
+    """Temp files of writes that a kill interrupted (atomic writes leave `.NAME.*.tmp` beside NAME)."""
+    from cuprl.training.rundir import checkpoint_dir
+
+    for folder in (d, checkpoint_dir(d)):
+        if not folder.is_dir():
+            continue
+        for p in folder.glob(".*.tmp"):
+            name = p.name[1:]
+            if name.startswith(("step_", *_TMP_NAMES)) and p.is_file():
+                p.unlink(missing_ok=True)
+
+
+def prepare_run_dir(cfg: TrainConfig, d: Path) -> dict | None:
+    """Check `d` before anything is written: refuse to overwrite a run without --resume, to resume
+    with changed settings (naming each; RESUMABLE_CHANGES may change), or to resume a run whose
+    checkpoints are gone but whose results are there. Returns the saved config when resuming.
+    Creates nothing (the trainer's first write makes `d`), so a run refused later leaves no folder.
     Shared by the off-policy Trainer and the on-policy trainer (cuprl.training.onpolicy)."""
+    _check_writable(d)
     has_run = (d / "config.json").exists() or latest_checkpoint(d) is not None
     if has_run and not cfg.resume:
         raise CuprlError(
             f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
         )
-    if cfg.resume and has_run:
-        saved = read_config(d)["config"]
-        now, defaults = to_dict(cfg), to_dict(TrainConfig())
-        # a section added to TrainConfig after the run was made (e.g. `ptf`) counts as its default
-        diff = sorted(
-            k for k in now
-            if k not in RESUMABLE_CHANGES and json.dumps(now[k]) != json.dumps(saved.get(k, defaults[k]))
+    if not (cfg.resume and has_run):
+        return None
+    saved = read_config(d)["config"]
+    diff = [(k, a, b) for k, a, b in config_differences(to_dict(cfg), saved) if k not in RESUMABLE_CHANGES]
+    if diff:
+        shown = ", ".join(f"{k.replace('_', '-')} {_show(a)} (saved: {_show(b)})" for k, a, b in diff)
+        raise CuprlError(
+            f"cannot resume {d}: {shown} differ from the saved run; a resumed run may change only "
+            "--steps, --eval-every, --eval-episodes, --checkpoint-every, learning rates, --device, "
+            "--torch-threads and --progress (start a new run with another --run-dir to change the rest)"
         )
-        if diff:
-            raise CuprlError(f"cannot resume {d}: these settings differ from the saved run: {', '.join(diff)}")
-    d.mkdir(parents=True, exist_ok=True)
+    if latest_checkpoint(d) is None:
+        _refuse_resume_without_checkpoint(cfg, d, saved)
+    _remove_stale_temp_files(d)
+    return saved
+
+
+def _refuse_resume_without_checkpoint(cfg: TrainConfig, d: Path, saved: dict) -> None:
+    """A run with no checkpoint restarts from step 0, which is right only if it never got past its
+    first checkpoint (killed before, or between logging and saving it); otherwise its checkpoints
+    were deleted and a restart would redo and overwrite its results."""
+    from cuprl.training.rundir import read_metrics
+
+    steps = [int(r["step"]) for r in read_metrics(d) if math.isfinite(r.get("step", math.nan))]
+    every = saved.get("checkpoint_every") or saved.get("eval_every") or cfg.eval_every
+    slack = cfg.mamba.batch_steps if cfg.algo == "mamba" else cfg.num_envs
+    exported = (d / "policy.json").exists()
+    if exported or (steps and max(steps) >= every + slack):
+        what = [f"metrics.csv runs to step {max(steps)}"] if steps else []
+        what += ["its policy was exported"] if exported else []
+        raise CuprlError(
+            f"cannot resume {d}: it has no checkpoint ({d / 'checkpoints'} is empty or missing) but "
+            f"{' and '.join(what)}; resuming would redo and overwrite them. Restore the checkpoint, or start a "
+            "new run with another --run-dir"
+        )
+
+
+def apply_resumable_changes(trainer: Any, saved: dict | None) -> None:
+    """After a checkpoint is restored: give the optimisers the configured learning rates and put the
+    evaluation / checkpoint schedule on the configured cadence (both may differ from the saved run)."""
+    cfg = trainer.cfg
+    flat = _flatten(to_dict(cfg), to_dict(TrainConfig()))
+    learner = trainer.learner
+    opts = {**_OPTIMIZER_LR, "actor_opt": "mamba.policy_lr" if cfg.algo == "mamba" else "sac.actor_lr"}
+    for attr, key in opts.items():
+        opt = getattr(learner, attr, None)
+        if isinstance(opt, torch.optim.Optimizer):
+            for group in opt.param_groups:
+                group["lr"] = flat[key]
+    for opt in getattr(learner, "value_opts", None) or []:
+        for group in opt.param_groups:
+            group["lr"] = cfg.mamba.value_lr
+    saved = saved or {}
+    if saved.get("eval_every", cfg.eval_every) != cfg.eval_every:
+        trainer.next_eval = (trainer.step // cfg.eval_every + 1) * cfg.eval_every
+    every = cfg.checkpoint_every or cfg.eval_every
+    if (saved.get("checkpoint_every") or saved.get("eval_every", cfg.eval_every)) != every:
+        trainer.next_checkpoint = (trainer.step // every + 1) * every
+    while trainer.next_checkpoint <= trainer.step:  # written by older versions: the restored step itself
+        trainer.next_checkpoint += every
+
+
+def resume_record(run_dir: Path, cfg: TrainConfig, saved: dict | None, step: int) -> list[dict]:
+    """config.json's "resumes": one entry per resume, with the settings it changed (old, new)."""
+    if saved is None:
+        return []
+    try:
+        history = list(read_config(run_dir).get("resumes", []))
+    except CuprlError:
+        history = []
+    changed = {
+        k: [b, a] for k, a, b in config_differences(to_dict(cfg), saved) if k not in ("resume", "run_dir")
+    }
+    return [*history, {"at_step": step, "changed": changed}]
+
+
+def check_resume_steps(cfg: TrainConfig, step: int, path: Path) -> None:
+    if cfg.steps < step:
+        raise CuprlError(
+            f"--steps {cfg.steps} is below the step of the checkpoint {path.name} ({step}); "
+            f"a resumed run can only go on: pass --steps {step} or more"
+        )
+
+
+def check_state_finite(state: Any, path: str = "") -> list[str]:
+    """Names of the floating-point tensors (nested in dicts / lists) that hold NaN or infinity."""
+    if isinstance(state, torch.Tensor):
+        return [path or "tensor"] if state.is_floating_point() and not torch.isfinite(state).all() else []
+    if isinstance(state, dict):
+        return [b for k, v in state.items() for b in check_state_finite(v, f"{path}.{k}" if path else str(k))]
+    if isinstance(state, (list, tuple)):
+        return [b for i, v in enumerate(state) for b in check_state_finite(v, f"{path}[{i}]")]
+    return []
 
 
 def eval_row(step: int, result: Any, elapsed: float, interval_steps: int, interval_time: float,
@@ -128,7 +274,7 @@ class Trainer:
         validate_config(cfg, sources_given=bool(sources))
         self.cfg = cfg
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-        self._prepare_run_dir()
+        self._saved_config = self._prepare_run_dir()
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         random.seed(cfg.seed)
@@ -163,12 +309,16 @@ class Trainer:
         self.last_eval: dict[str, float] = {}
         self.recent_episodes: list[dict[str, float]] = []
         self.accum: dict[str, torch.Tensor] = {}
+        self.accum_counts: dict[str, int] = {}
         self.accum_count = 0
         self.obs: np.ndarray | None = None
         if cfg.resume and latest_checkpoint(self.run_dir) is not None:
             self._restore(latest_checkpoint(self.run_dir))
+            apply_resumable_changes(self, self._saved_config)
         else:
             self.obs = self.pool.reset()
+            if self.metrics.rows:  # killed before its first checkpoint: those rows are redone
+                self.metrics.truncate_after(0)
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
@@ -180,6 +330,7 @@ class Trainer:
                 "env_spec": dataclasses.asdict(spec),
                 "sources": [s.name for s in self.sources],
                 "resumed_from_step": self.step,
+                "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
             },
         )
 
@@ -187,8 +338,8 @@ class Trainer:
     def _checkpoint_every(self) -> int:
         return self.cfg.checkpoint_every or self.cfg.eval_every
 
-    def _prepare_run_dir(self) -> None:
-        prepare_run_dir(self.cfg, self.run_dir)
+    def _prepare_run_dir(self) -> dict | None:
+        return prepare_run_dir(self.cfg, self.run_dir)
 
     # ----- checkpoint -------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
@@ -201,6 +352,7 @@ class Trainer:
             "last_eval": self.last_eval,
             "recent_episodes": self.recent_episodes,
             "accum_count": self.accum_count,
+            "accum_counts": self.accum_counts,
             "action_rng": self.action_rng.bit_generator.state,
             "pool": self.pool.state_dict(),
         }
@@ -213,7 +365,7 @@ class Trainer:
         }
 
     def _restore(self, path: Path) -> None:
-        state = load_checkpoint(path)
+        path, state = load_resumable_checkpoint(self.run_dir)
         try:
             self.learner.load_state_dict(state["learner"])
             self.buffer.load_state_dict(state["buffer"])
@@ -223,15 +375,23 @@ class Trainer:
             raise CuprlError(f"checkpoint {path} does not fit this run ({type(e).__name__}: {e})") from None
         torch.set_rng_state(state["torch_rng"])
         self.accum, self.accum_count = dict(state["accum"]), int(meta["accum_count"])
+        self.accum_counts = meta.get("accum_counts", dict.fromkeys(self.accum, self.accum_count))
         self.action_rng.bit_generator.state = meta["action_rng"]
         self.step, self.next_eval = int(meta["step"]), int(meta["next_eval"])
         self.next_checkpoint = int(meta["next_checkpoint"])
         self.elapsed, self.train_time = float(meta["elapsed"]), float(meta["train_time"])
         self.last_eval, self.recent_episodes = meta["last_eval"], meta["recent_episodes"]
+        check_resume_steps(self.cfg, self.step, path)
         self.metrics.truncate_after(self.step)
 
     def save(self) -> Path:
-        return save_checkpoint(self.run_dir, self.step, self._state())
+        """Checkpoint now, unless the state went non-finite: then stop with the last good one kept."""
+        self._check_finite()
+        state = self._state()
+        bad = check_state_finite(state["learner"])
+        if bad:
+            self._stop_non_finite(bad)
+        return save_checkpoint(self.run_dir, self.step, state)
 
     # ----- one iteration --------------------------------------------------------------------------
     def collect(self) -> None:
@@ -274,8 +434,9 @@ class Trainer:
             return
         for _ in range(cfg.updates_per_iteration):
             info = self.learner.update(self.buffer.sample(cfg.sac.batch_size))
-            for k, v in info.items():
+            for k, v in info.items():  # sums and per-key counts: some keys come only from some updates
                 self.accum[k] = self.accum[k] + v if k in self.accum else v.clone()
+                self.accum_counts[k] = self.accum_counts.get(k, 0) + 1
             self.accum_count += 1
             if self.learner.num_updates % 1000 == 0:
                 self._check_finite()
@@ -283,12 +444,16 @@ class Trainer:
     def _check_finite(self) -> None:
         bad = [k for k, v in self.accum.items() if k.startswith("loss/") and not torch.isfinite(v).all()]
         if bad:
-            ckpt = latest_checkpoint(self.run_dir)
-            kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
-            raise CuprlError(
-                f"non-finite {', '.join(bad)} near step {self.step}; training stopped, {kept} "
-                "(try a lower learning rate or --sac.precision fp32)"
-            )
+            self._stop_non_finite(bad)
+
+    def _stop_non_finite(self, bad: list[str]) -> None:
+        ckpt = latest_checkpoint(self.run_dir)
+        kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
+        shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+        raise CuprlError(
+            f"non-finite {shown} near step {self.step}; training stopped, {kept} "
+            "(try a lower learning rate or --sac.precision fp32; a resume may lower learning rates)"
+        )
 
     # ----- evaluation and logging -------------------------------------------------------------------
     def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
@@ -302,11 +467,11 @@ class Trainer:
         )
         row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
         if self.accum_count:
-            row.update({k: float(v) / self.accum_count for k, v in sorted(self.accum.items())})
+            row.update({k: float(v) / self.accum_counts[k] for k, v in sorted(self.accum.items())})
         row["num_updates"] = self.learner.num_updates
         log_row(self.metrics, self.tb, row)
         self.last_eval = {"step": self.step, "success_rate": result.success_rate, "return": result.mean_return}
-        self.accum, self.accum_count, self.recent_episodes = {}, 0, []
+        self.accum, self.accum_counts, self.accum_count, self.recent_episodes = {}, {}, 0, []
         return row
 
     def export_policy(self) -> None:
