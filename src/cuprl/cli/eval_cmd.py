@@ -29,6 +29,9 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes <= 0:
         raise CuprlError(f"--episodes must be positive, got {args.episodes}")
     saved = read_config(args.run_dir)["config"]
+    if args.video:  # before the evaluation, not after it
+        check_video_target(args.video)
+        check_rendering(saved["task"])
     if read_card(args.run_dir)["kind"] == "multipolar":
         # MULTIPOLAR acts through its sources: rebuilt from the specs its card lists
         from cuprl.learners.multipolar import load_multipolar_policy
@@ -47,3 +50,55 @@ def run(args: argparse.Namespace) -> int:
         v = record_episode(policy, saved["task"], seed, args.video)
         print(f"video: {v['path']} ({v['frames']} frames, success {v['success']:.0f}, return {v['return']:.1f})")
     return 0
+
+
+def check_video_target(path: Path) -> None:
+    """A .mp4/.gif path whose folder exists (or can be made) and is writable."""
+    import tempfile
+
+    from cuprl.errors import CuprlError
+
+    if path.suffix not in (".mp4", ".gif"):
+        raise CuprlError(f"--video must end in .mp4 or .gif, got {path.name}")
+    if path.is_dir():
+        raise CuprlError(f"--video {path} is a directory; give a file name ending in .mp4 or .gif")
+    folder = path.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise CuprlError(f"--video {path}: {folder} is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise CuprlError(f"--video {path}: cannot write in {folder} ({e.strerror})") from None
+
+
+def check_rendering(task: str) -> None:
+    """Render one frame of `task` offscreen, or say what is missing for this kind of env."""
+    import os
+
+    from cuprl.envs.factory import is_metaworld_task, make_env
+    from cuprl.errors import CuprlError
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        env = make_env(task, 0, render_mode="rgb_array", render_size=64)
+        env.reset(seed=0)
+        frame = env.render()
+        env.close()
+    except CuprlError:
+        raise
+    except Exception as e:
+        text = f"{type(e).__name__}: {e}".splitlines()[0]
+        if "pygame" in text.lower():
+            raise CuprlError(f"--video: rendering {task} needs pygame ({text}); "
+                             "pip install \"gymnasium[classic-control]\"") from None
+        if is_metaworld_task(task) or "mujoco" in text.lower() or "gl" in text.lower():
+            raise CuprlError(
+                f"--video: offscreen MuJoCo rendering is not available here ({text}); MUJOCO_GL="
+                f"{os.environ.get('MUJOCO_GL')}: egl needs libEGL (apt-get install libegl1), osmesa needs "
+                "libOSMesa (apt-get install libosmesa6); see docs/install.md") from None
+        raise CuprlError(f"--video: {task} cannot render frames ({text})") from None
+    if frame is None:
+        raise CuprlError(f"--video: {task} returns no frames in rgb_array mode")

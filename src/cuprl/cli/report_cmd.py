@@ -11,7 +11,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "report",
         help="figures and statistics (bootstrap CIs, IQM, probability of improvement) from run directories",
         description="Finds run directories (by config.json) under each DIR and writes REPORT_DIR/report.md with "
-        "success-rate and return curves per task (95%% bootstrap CIs across seeds), the IQM of final success "
+        "success-rate and return curves per task (95% bootstrap CIs across seeds), the IQM of final success "
         "with stratified-bootstrap CIs, the probability of improvement of CUP over each other method, CUP's "
         "selection fractions, and sources' expected advantage along an episode where recorded.",
     )

@@ -32,10 +32,23 @@ _KNOB_HELP = {
 }
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `cuprl sources {list,show,make}`."""
-    from cuprl.sources.specs import SPEC_HELP
 
+
+def _spec_help() -> str:
+    """cuprl.sources.specs.SPEC_HELP, read from its source: importing cuprl.sources imports torch,
+    which `cuprl --help` should not pay for (a test keeps the two equal)."""
+    import re
+
+    text = (Path(__file__).resolve().parent.parent / "sources" / "specs.py").read_text()
+    m = re.search(r'^SPEC_HELP = "([^"\n]*)"', text, re.M)
+    return m.group(1) if m else "zoo:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy"
+
+
+SPEC_HELP = _spec_help()
+
+
+def register(subparsers: argparse._SubParsersAction, make_knobs: bool = True) -> None:
+    """Add `cuprl sources {list,show,make}`; `make`'s knobs only with make_knobs (they import torch)."""
     p = subparsers.add_parser(
         "sources",
         help="list, show or make source policies (the zoo)",
@@ -70,6 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     make.add_argument("task", metavar="TASK", help="a Meta-World v3 task, e.g. push-v3 (see `cuprl tasks`)")
     make.add_argument("--out", type=Path, default=None, help="output folder (default: the package zoo)")
     make.add_argument("--seed", type=int, default=0, help="seed of envs, noise and training (default 0)")
+    if not make_knobs:  # `cuprl --help` and other commands: no torch import for the knobs' defaults
+        make.set_defaults(func=_make)
+        return
     from cuprl.sources.zoo import ZooConfig
 
     base = ZooConfig()
@@ -93,17 +109,23 @@ def _list(args: argparse.Namespace) -> int:
     from cuprl.sources.zoo import list_zoo
 
     rows = list_zoo(args.zoo_dir)
-    table = Table(title="cuprl zoo" if rows else "cuprl zoo (empty: make entries with `cuprl sources make`)")
-    # The name is never truncated: it is what a user types next (`--source zoo:TASK`).
-    table.add_column("name", no_wrap=True, min_width=max([4, *(len(r["name"]) for r in rows)]))
-    table.add_column("task", overflow="fold")
+    table = Table(title="cuprl zoo" if rows else "cuprl zoo (empty: make entries with `cuprl sources make`)",
+                  caption="full cards: cuprl sources show zoo:TASK" if rows else None)
+    # One line per policy in 80 columns: the name is never truncated (it is what a user types next,
+    # `--sources zoo:TASK`, and names the task); the provenance is cut with an ellipsis instead.
+    names = [r["name"] if r["name"] == f"zoo:{r['task']}" else f"{r['name']} ({r['task']})" for r in rows]
+    table.add_column("name", no_wrap=True, min_width=max([4, *(len(n) for n in names)]))
     table.add_column("success", justify="right", no_wrap=True)
     table.add_column("size", justify="right", no_wrap=True)
-    table.add_column("provenance", min_width=12)
-    for r in rows:
+    console = Console()
+    name_width = max([4, *(len(n) for n in names)])
+    room = max(10, console.width - name_width - len("success") - len("1000 KiB") - 13)  # 13: borders, padding
+    table.add_column("provenance", no_wrap=True, max_width=room)
+    for name, r in zip(names, rows, strict=True):
         success = "?" if r["success"] is None else f"{r['success']:.2f}"
-        table.add_row(r["name"], r["task"], success, _human_size(r["size"]), r["provenance"])
-    Console().print(table)
+        prov = r["provenance"] if len(r["provenance"]) <= room else r["provenance"][: room - 1] + "…"
+        table.add_row(name, success, _human_size(r["size"]), prov)
+    console.print(table)
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -23,6 +24,7 @@ from cuprl.policies.networks import TanhGaussianActor
 
 CARD_FORMAT = "cuprl-policy"
 CARD_VERSION = 1
+MAX_CARD_BYTES = 1 << 20
 REQUIRED_CARD_KEYS = ("format", "format_version", "kind", "observation_dim", "action_dim", "hidden", "sha256")
 
 
@@ -49,7 +51,15 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 
 
 def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """SHA-256 of a regular file, read in 1 MiB chunks (a device or FIFO is refused, not read forever)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CuprlError(f"{path} is not a regular file")
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def policy_paths(path: str | Path) -> tuple[Path, Path]:
@@ -94,6 +104,8 @@ def read_card(path: str | Path) -> dict[str, Any]:
     _, card_path = policy_paths(path)
     if not card_path.exists():
         raise CuprlError(f"policy card {card_path} is missing (a cuprl policy is policy.safetensors + policy.json)")
+    if not card_path.is_file() or card_path.stat().st_size > MAX_CARD_BYTES:
+        raise CuprlError(f"policy card {card_path} is not a regular JSON file of at most {MAX_CARD_BYTES} bytes")
     try:
         card = json.loads(card_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -103,13 +115,55 @@ def read_card(path: str | Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED_CARD_KEYS if k not in card]
     if missing:
         raise CuprlError(f"policy card {card_path} lacks {', '.join(missing)}")
+    check_card(card, card_path)
     return card
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def check_card(card: dict[str, Any], card_path: Path) -> None:
+    """One-line CuprlError naming the first card field no policy can have, and what is accepted."""
+    from cuprl.validation import MAX_NETWORK_PARAMS, MAX_WIDTH, mlp_params
+
+    def bad(field: str, accepted: str) -> CuprlError:
+        return CuprlError(f"policy card {card_path}: {field} is {json.dumps(card.get(field))}; expected {accepted}")
+
+    if card["format_version"] != CARD_VERSION or not _is_int(card["format_version"]):
+        raise bad("format_version", f"{CARD_VERSION} (this cuprl reads version {CARD_VERSION} cards only)")
+    if not isinstance(card["kind"], str):
+        raise bad("kind", "a string such as \"tanh_gaussian_mlp\"")
+    for field in ("observation_dim", "action_dim"):
+        if not _is_int(card[field]) or not 1 <= card[field] <= MAX_WIDTH:
+            raise bad(field, f"a positive integer (at most {MAX_WIDTH})")
+    hidden = card["hidden"]
+    if not isinstance(hidden, list) or not hidden or not all(_is_int(h) and 1 <= h <= MAX_WIDTH for h in hidden):
+        raise bad("hidden", f"a non-empty list of layer widths, integers in [1, {MAX_WIDTH}]")
+    if mlp_params(card["observation_dim"], tuple(hidden), 2 * card["action_dim"]) > MAX_NETWORK_PARAMS:
+        raise bad("hidden", f"widths giving at most {MAX_NETWORK_PARAMS:,} parameters")
+    bounds = {}
+    for field, default in (("log_std_min", -20.0), ("log_std_max", 2.0)):
+        v = card.get(field, default)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise bad(field, "a finite number")
+        bounds[field] = v
+    if not bounds["log_std_min"] < bounds["log_std_max"]:
+        raise CuprlError(
+            f"policy card {card_path}: log_std_min ({bounds['log_std_min']}) must be below "
+            f"log_std_max ({bounds['log_std_max']})"
+        )
+    sha = card["sha256"]
+    if not isinstance(sha, str) or len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        raise bad("sha256", "64 lowercase hex digits")
 
 
 def read_verified_tensors(weights_path: Path, card: dict[str, Any]) -> dict[str, torch.Tensor]:
     """The weights file's tensors, after checking it exists and matches the card's sha256."""
     if not weights_path.exists():
         raise CuprlError(f"policy weights {weights_path} are missing")
+    if not weights_path.is_file():
+        raise CuprlError(f"policy weights {weights_path} are not a regular file")
     if sha256_file(weights_path) != card["sha256"]:
         raise CuprlError(
             f"policy weights {weights_path} do not match their card's sha256 (truncated, corrupt or modified file)"

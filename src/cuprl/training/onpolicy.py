@@ -41,11 +41,28 @@ from cuprl.envs.pool import EnvPool, derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.mamba import MAMBALearner, max_baseline_advantage, nonfinite_losses, segment_returns
 from cuprl.policies.export import save_policy
-from cuprl.sources.base import SourcePolicy
+from cuprl.sources.base import SourcePolicy, limit_source_means
 from cuprl.sources.specs import load_sources
 from cuprl.training.evaluate import actor_policy, evaluate
-from cuprl.training.loop import ENV_TAG, default_run_dir, eval_row, log_row, prepare_run_dir, validate_config
-from cuprl.training.rundir import MetricsCSV, latest_checkpoint, load_checkpoint, save_checkpoint, write_config
+from cuprl.training.loop import (
+    ENV_TAG,
+    apply_resumable_changes,
+    check_resume_steps,
+    check_state_finite,
+    default_run_dir,
+    eval_row,
+    log_row,
+    prepare_run_dir,
+    resume_record,
+    validate_config,
+)
+from cuprl.training.rundir import (
+    MetricsCSV,
+    latest_checkpoint,
+    load_resumable_checkpoint,
+    save_checkpoint,
+    write_config,
+)
 
 SWITCH_TAG, MINIBATCH_TAG = 5, 6
 DEFAULT_HORIZON = 1000
@@ -95,7 +112,7 @@ class OnPolicyTrainer:
         validate_mamba(cfg)
         self.cfg = cfg
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-        prepare_run_dir(cfg, self.run_dir)
+        self._saved_config = prepare_run_dir(cfg, self.run_dir)
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         random.seed(cfg.seed)
@@ -110,7 +127,8 @@ class OnPolicyTrainer:
             sources = load_sources(cfg.source_specs(), spec.observation_dim, spec.action_dim, cfg.device)
         for s in sources:
             s.check_compatible(spec.observation_dim, spec.action_dim)
-        self.sources = sources
+        self.sources = limit_source_means(sources, cfg.source_mean_limit)
+        sources = self.sources
         self.learner = MAMBALearner(spec.observation_dim, spec.action_dim, cfg.mamba, sources, cfg.device)
         self.horizon = spec.max_episode_steps or DEFAULT_HORIZON
         self.switch_rng = np.random.default_rng(derive_seed(cfg.seed, SWITCH_TAG))
@@ -135,10 +153,13 @@ class OnPolicyTrainer:
         self.steps_learner_eps, self.steps_mixed_eps = 0, 0
         if cfg.resume and latest_checkpoint(self.run_dir) is not None:
             self._restore(latest_checkpoint(self.run_dir))
+            apply_resumable_changes(self, self._saved_config)
         else:
             self.obs = self.pool.reset()
             for i in range(n):
                 self._start_episode(i)
+            if self.metrics.rows:  # killed before its first checkpoint: those rows are redone
+                self.metrics.truncate_after(0)
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
@@ -147,6 +168,7 @@ class OnPolicyTrainer:
             "env_spec": dataclasses.asdict(spec),
             "sources": [s.name for s in sources],
             "resumed_from_step": self.step,
+            "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
         })
 
     # ----- roll-in / roll-out -------------------------------------------------------------------
@@ -284,7 +306,7 @@ class OnPolicyTrainer:
         }
 
     def _restore(self, path: Path) -> None:
-        state = load_checkpoint(path)
+        path, state = load_resumable_checkpoint(self.run_dir)
         try:
             self.learner.load_state_dict(state["learner"])
             if len(state["value_buffers"]) != len(self.value_buffers):
@@ -306,10 +328,19 @@ class OnPolicyTrainer:
         self.ep_switch = np.asarray(meta["ep_switch"], dtype=np.int64)
         self.controller = np.asarray(meta["controller"], dtype=np.int64)
         self.steps_learner_eps, self.steps_mixed_eps = int(meta["steps_learner_eps"]), int(meta["steps_mixed_eps"])
+        check_resume_steps(self.cfg, self.step, path)
         self.metrics.truncate_after(self.step)
 
     def save(self) -> Path:
-        return save_checkpoint(self.run_dir, self.step, self._state())
+        """Checkpoint now, unless the networks or optimisers went non-finite (the last good one is kept)."""
+        state = self._state()
+        bad = check_state_finite(state["learner"])
+        if bad:
+            ckpt = latest_checkpoint(self.run_dir)
+            kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
+            raise CuprlError(f"non-finite {', '.join(bad[:3])} near step {self.step}; training stopped, {kept} "
+                             "(try a lower --mamba.policy-lr or --mamba.value-lr)")
+        return save_checkpoint(self.run_dir, self.step, state)
 
     def export_policy(self) -> None:
         cfg, ev = self.cfg, self.last_eval

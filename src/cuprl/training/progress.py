@@ -3,6 +3,7 @@ line per evaluation, which also reads well in logs that are not a terminal."""
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -47,7 +48,7 @@ class Progress:
         self._last = step
         speed = self._bar.tasks[0].speed
         self._bar.update(self._task, completed=step, sps=f"{speed:.0f}" if speed else "-",
-                         success="-" if success is None else f"{success:.2f}")
+                         success="-" if success is None or math.isnan(success) else f"{success:.2f}")
 
     def log_row(self, row: dict) -> None:
         if not self.enabled:
@@ -56,8 +57,11 @@ class Progress:
         if "cup/ea" in row:
             sel = ", ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in row.items() if k.startswith("cup/select/"))
             extra = f" | EA {row['cup/ea']:.3g} weight {row['cup/weight']:.3g} KL {row['cup/kl']:.3g} | {sel}"
+        success = row["eval/success_rate"]
+        # envs without a success flag (Pendulum-v1, ...) report NaN: show what they have, the return
+        shown = f"success {success:.2f}  " if not math.isnan(success) else ""
         self.console.print(
-            f"step {int(row['step']):>8}  success {row['eval/success_rate']:.2f}  return {row['eval/return']:8.1f}  "
+            f"step {int(row['step']):>8}  {shown}return {row['eval/return']:8.1f}  "
             f"{row['steps_per_s']:.0f} steps/s{extra}", highlight=False)
 
     def __exit__(self, *exc) -> None:

@@ -1,0 +1,226 @@
+"""Bad inputs through the real CLI: each is refused with exit code 2 and one line naming the problem,
+never a traceback, and leaves any run directory as it was (issue #12).
+
+The table runs `cuprl.cli.main.main(argv)` in this process (the same code path as the `cuprl`
+command, without paying a torch import per case); `test_table_sample_in_subprocesses` runs a sample
+of it as real `python -m cuprl.cli.main` processes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cuprl.cli.main import main
+from cuprl.config import SACConfig, TrainConfig
+from cuprl.training.loop import train
+from cuprl.training.rundir import checkpoints, read_metrics
+
+TOY = "cuprl/PointGoal-v0"
+TINY = ["--task", TOY, "--steps", "200", "--random-steps", "100", "--eval-every", "100", "--eval-episodes", "1",
+        "--sac.hidden", "16", "16", "--sac.batch-size", "32", "--buffer-size", "1000", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """A finished 500-step run (checkpoints at 250 and 500, policy exported)."""
+    d = tmp_path_factory.mktemp("finished") / "run"
+    train(TrainConfig(task=TOY, steps=500, seed=3, run_dir=str(d), random_steps=100, eval_every=250,
+                      eval_episodes=1, buffer_size=2000, progress=False, sac=SACConfig(hidden=(16, 16), batch_size=32)))
+    return d
+
+
+@pytest.fixture
+def run_copy(finished_run, tmp_path) -> Path:
+    d = tmp_path / "run"
+    shutil.copytree(finished_run, d)
+    return d
+
+
+def snapshot(d: Path) -> dict[str, str] | None:
+    if not d.exists():
+        return None
+    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+            for p in sorted(d.rglob("*"))}
+
+
+def refused(argv: list[str], capsys, *expected: str) -> str:
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert "Traceback" not in err and err.count("\n") == 0 and err.startswith("cuprl: error: "), err
+    for e in expected:
+        assert e in err, err
+    return err
+
+
+# (extra argv for a fresh run, text the one-line message must contain)
+BAD_NEW_RUN = [
+    (["--checkpoint-every", "-100"], "--checkpoint-every must be a positive"),
+    (["--checkpoint-every", "0"], "--checkpoint-every must be a positive"),
+    (["--cup.beta1", "nan"], "--cup.beta1 must be a finite number"),
+    (["--cup.beta1", "-30"], "--cup.beta1 must be a finite number >= 0"),
+    (["--cup.beta2", "inf"], "--cup.beta2 must be a finite number"),
+    (["--sac.gamma", "2"], "--sac.gamma must be in [0, 1]"),
+    (["--sac.tau", "nan"], "--sac.tau must be a finite number"),
+    (["--sac.log-std-min", "3", "--sac.log-std-max", "2"], "--sac.log-std-min (3.0) must be below --sac.log-std-max"),
+    (["--buffer-size", "10"], "--buffer-size (10) must be at least --sac.batch-size (32)"),
+    (["--sac.actor-lr", "-1"], "--sac.actor-lr must be a finite number > 0"),
+    (["--sac.actor-lr", "nan"], "--sac.actor-lr must be a finite number > 0"),
+    (["--sac.init-temperature", "0"], "--sac.init-temperature must be a finite number > 0"),
+    (["--sac.hidden", "0"], "--sac.hidden widths must be integers in [1,"),
+    (["--sac.hidden", "100000", "100000"], "--sac.hidden 100000 100000 is a network of over"),
+    (["--seed", "-1"], "--seed must be an integer in [0, 2^63 - 1]"),
+    (["--device", "foo"], "--device 'foo' is not a torch device"),
+    (["--torch-threads", "-2"], "--torch-threads must be a positive integer"),
+    (["--steps", "many"], "Error parsing --steps"),
+    (["--stepz", "3"], "did you mean --steps?"),
+    (["--algo", "cup"], "--algo cup needs --sources"),
+]
+
+
+@pytest.mark.parametrize("extra,expected", BAD_NEW_RUN, ids=[" ".join(a) for a, _ in BAD_NEW_RUN])
+def test_bad_option_refused_in_one_line_and_no_run_dir_made(extra, expected, tmp_path, capsys):
+    d = tmp_path / "run"
+    refused(["train", *TINY, "--run-dir", str(d), *extra], capsys, expected)
+    assert not d.exists()
+
+
+def test_bad_option_leaves_existing_run_untouched(run_copy, capsys):
+    before = snapshot(run_copy)
+    refused(["train", "--run-dir", str(run_copy), "--resume", "--sac.gamma", "2"], capsys, "--sac.gamma")
+    assert snapshot(run_copy) == before
+
+
+def test_run_dir_that_is_a_file_or_under_a_file(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    refused(["train", *TINY, "--run-dir", str(f)], capsys, "exists and is not a directory")
+    refused(["train", *TINY, "--run-dir", str(f / "run")], capsys, "is a file, not a directory")
+    assert f.read_text() == "x"
+
+
+def test_resume_names_every_differing_option_and_changes_nothing(run_copy, capsys):
+    before = snapshot(run_copy)
+    err = refused(["train", "--run-dir", str(run_copy), "--resume", "--seed", "99", "--task", "Pendulum-v1",
+                   "--sac.batch-size", "64", "--steps", "1000"], capsys)
+    assert "seed 99 (saved: 3)" in err and "task Pendulum-v1 (saved: cuprl/PointGoal-v0)" in err
+    assert "sac.batch-size 64 (saved: 32)" in err and "steps" not in err.split("differ")[0]
+    assert snapshot(run_copy) == before
+
+
+def test_resume_applies_and_records_safe_changes(run_copy, capsys):
+    import torch
+
+    rc = main(["train", "--run-dir", str(run_copy), "--resume", "--steps", "750", "--sac.actor-lr", "1e-4",
+               "--eval-every", "125", "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    saved = json.loads((run_copy / "config.json").read_text())
+    assert saved["config"]["sac"]["actor_lr"] == 1e-4 and saved["config"]["steps"] == 750
+    change = saved["resumes"][-1]
+    assert change["at_step"] == 500
+    assert change["changed"]["sac.actor_lr"] == [3e-4, 1e-4] and change["changed"]["eval_every"] == [250, 125]
+    # the new cadence is applied after the restored step; no extra checkpoint one step after it
+    assert [int(r["step"]) for r in read_metrics(run_copy)] == [250, 500, 625, 750]
+    assert [p.name for p in checkpoints(run_copy)] == ["step_0000000625.pt", "step_0000000750.pt"]
+    state = torch.load(checkpoints(run_copy)[-1], weights_only=True)
+    assert state["learner"]["actor_opt"]["param_groups"][0]["lr"] == 1e-4
+
+
+def test_resume_to_fewer_steps_than_the_checkpoint_is_refused(run_copy, capsys):
+    before = snapshot(run_copy)
+    refused(["train", "--run-dir", str(run_copy), "--resume", "--steps", "300"], capsys,
+            "--steps 300 is below the step of the checkpoint", "500")
+    assert snapshot(run_copy) == before
+
+
+def test_resume_without_checkpoint_refused_when_results_exist(run_copy, capsys):
+    shutil.rmtree(run_copy / "checkpoints")
+    before = snapshot(run_copy)
+    refused(["train", "--run-dir", str(run_copy), "--resume", "--steps", "1000"], capsys,
+            "has no checkpoint", "metrics.csv runs to step 500", "policy was exported")
+    assert snapshot(run_copy) == before
+
+
+def test_resume_of_a_dir_without_a_run(tmp_path, capsys):
+    refused(["train", "--run-dir", str(tmp_path / "nothing"), "--resume"], capsys, "holds no run to resume")
+    assert not (tmp_path / "nothing").exists()
+
+
+# policy card edits that `cuprl eval` must refuse, naming the field
+BAD_CARDS = [
+    ({"log_std_min": float("nan")}, "log_std_min is NaN; expected a finite number"),
+    ({"log_std_min": 3.0, "log_std_max": -1.0}, "log_std_min (3.0) must be below log_std_max (-1.0)"),
+    ({"observation_dim": 4.5}, "observation_dim is 4.5; expected a positive integer"),
+    ({"observation_dim": -3}, "observation_dim is -3; expected a positive integer"),
+    ({"format_version": 99}, "format_version is 99; expected 1"),
+    ({"hidden": [1000000, 1000000]}, "hidden is [1000000, 1000000]; expected"),
+    ({"sha256": "abc"}, "sha256 is \"abc\"; expected 64 lowercase hex digits"),
+]
+
+
+@pytest.mark.parametrize("edit,expected", BAD_CARDS, ids=[next(iter(e)) + str(i) for i, (e, _) in enumerate(BAD_CARDS)])
+def test_bad_policy_card_refused_naming_the_field(edit, expected, run_copy, capsys):
+    card_path = run_copy / "policy.json"
+    card = json.loads(card_path.read_text())
+    card.update(edit)
+    card_path.write_text(json.dumps(card))
+    refused(["eval", str(run_copy), "--episodes", "1"], capsys, expected)
+
+
+def test_weights_symlinked_to_a_device_refused(run_copy, capsys):
+    (run_copy / "policy.safetensors").unlink()
+    (run_copy / "policy.safetensors").symlink_to("/dev/zero")
+    refused(["eval", str(run_copy), "--episodes", "1"], capsys, "not a regular file")
+
+
+def test_eval_video_checked_before_evaluating(run_copy, tmp_path, capsys):
+    refused(["eval", str(run_copy), "--episodes", "1", "--video", str(tmp_path / "v.avi")], capsys,
+            "--video must end in .mp4 or .gif")
+    f = tmp_path / "afile"
+    f.write_text("x")
+    refused(["eval", str(run_copy), "--episodes", "1", "--video", str(f / "v.mp4")], capsys, "--video")
+
+
+def test_warns_when_steps_do_not_pass_random_steps(tmp_path, capsys):
+    rc = main(["train", *TINY, "--random-steps", "200", "--run-dir", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "warning: --steps 200 is not beyond --random-steps 200" in err
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "cuprl.cli.main", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+def test_table_sample_in_subprocesses(run_copy, tmp_path):
+    before = snapshot(run_copy)
+    cases = [
+        (["train", *TINY, "--run-dir", str(tmp_path / "new"), "--checkpoint-every", "-100"], "--checkpoint-every"),
+        (["train", "--run-dir", str(run_copy), "--resume", "--seed", "99"], "seed 99 (saved: 3)"),
+    ]
+    for argv, expected in cases:
+        r = _cli(*argv, cwd=tmp_path)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip().count("\n") == 0 and expected in r.stderr, r.stderr
+    assert not (tmp_path / "new").exists() and snapshot(run_copy) == before
+
+
+def test_help_is_fast_and_imports_no_torch(tmp_path):
+    code = ("import sys; from cuprl.cli.main import build_parser; build_parser(['--help']).format_help(); "
+            "print('torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "False", r.stderr
+
+
+def test_spec_help_copy_matches():
+    from cuprl.cli.sources_cmd import SPEC_HELP
+    from cuprl.sources.specs import SPEC_HELP as REAL
+
+    assert SPEC_HELP == REAL

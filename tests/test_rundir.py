@@ -1,0 +1,96 @@
+"""Checkpoint files: checksums, the previous checkpoint as a fallback, stale temp files, and no
+checkpoint of a non-finite state (issue #12)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cuprl.config import SACConfig, TrainConfig
+from cuprl.errors import CuprlError
+from cuprl.training.loop import Trainer, prepare_run_dir
+from cuprl.training.rundir import (
+    checkpoint_dir,
+    checkpoints,
+    load_checkpoint,
+    load_resumable_checkpoint,
+    save_checkpoint,
+)
+
+
+def _state(x: float) -> dict:
+    return {"w": torch.full((64,), x), "meta_json": "{}"}
+
+
+def test_checkpoint_has_a_checksum_and_a_flipped_byte_is_refused(tmp_path):
+    path = save_checkpoint(tmp_path, 10, _state(1.0))
+    assert path.with_suffix(".sha256").exists()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(CuprlError, match="does not match its SHA-256"):
+        load_checkpoint(path)
+    assert path.exists()
+
+
+def test_two_newest_kept_and_a_damaged_newest_falls_back(tmp_path):
+    for step in (10, 20, 30):
+        save_checkpoint(tmp_path, step, _state(float(step)))
+    assert [p.name for p in checkpoints(tmp_path)] == ["step_0000000020.pt", "step_0000000030.pt"]
+    assert sorted(p.name for p in checkpoint_dir(tmp_path).glob("*.sha256")) == [
+        "step_0000000020.sha256", "step_0000000030.sha256"]
+    newest = checkpoints(tmp_path)[-1]
+    newest.write_bytes(newest.read_bytes()[:100])
+    warnings: list[str] = []
+    path, state = load_resumable_checkpoint(tmp_path, warn=warnings.append)
+    assert path.name == "step_0000000020.pt" and float(state["w"][0]) == 20.0
+    assert len(warnings) == 1 and "step_0000000030.pt" in warnings[0] and "previous checkpoint" in warnings[0]
+    assert newest.exists()  # left in place
+
+
+def test_all_checkpoints_damaged_is_one_error(tmp_path):
+    for step in (10, 20):
+        save_checkpoint(tmp_path, step, _state(1.0))
+    for p in checkpoints(tmp_path):
+        p.write_bytes(b"garbage")
+    with pytest.raises(CuprlError, match="and the 1 older one"):
+        load_resumable_checkpoint(tmp_path)
+
+
+def tiny(run_dir, **kw) -> TrainConfig:
+    base = dict(task="cuprl/PointGoal-v0", steps=300, seed=1, run_dir=str(run_dir), random_steps=100,
+                eval_every=150, eval_episodes=1, buffer_size=1000, progress=False,
+                sac=SACConfig(hidden=(16, 16), batch_size=32))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_stale_temp_files_removed_on_resume(tmp_path):
+    d = tmp_path / "run"
+    Trainer(tiny(d)).run()
+    stale = [d / ".metrics.csv.abc123.tmp", checkpoint_dir(d) / ".step_0000000450.pt.xyz.tmp"]
+    mine = d / ".notes.tmp"  # not a cuprl temp file: kept
+    for p in (*stale, mine):
+        p.write_bytes(b"partial")
+    prepare_run_dir(tiny(d, resume=True, steps=450), d)
+    assert not any(p.exists() for p in stale) and mine.exists()
+
+
+def test_failed_start_leaves_no_run_dir(tmp_path):
+    d = tmp_path / "run"
+    with pytest.raises(CuprlError):
+        Trainer(tiny(d, algo="cup", sources=("zoo:no-such-task-v3",)))
+    assert not d.exists()
+
+
+def test_non_finite_state_is_not_checkpointed(tmp_path):
+    d = tmp_path / "run"
+    trainer = Trainer(tiny(d))
+    trainer.step = 100
+    trainer.save()
+    with torch.no_grad():
+        next(trainer.learner.actor.parameters()).fill_(float("inf"))
+    trainer.step = 200
+    with pytest.raises(CuprlError, match=r"non-finite actor\..* step_0000000100\.pt is kept"):
+        trainer.save()
+    assert [p.name for p in checkpoints(d)] == ["step_0000000100.pt"]
