@@ -224,3 +224,48 @@ def test_spec_help_copy_matches():
     from cuprl.sources.specs import SPEC_HELP as REAL
 
     assert SPEC_HELP == REAL
+
+
+def test_full_disk_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import cuprl.training.loop as loop
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "checkpoints"))
+
+    monkeypatch.setattr(loop, "save_checkpoint", full)
+    refused(["train", *TINY, "--run-dir", str(tmp_path / "run")], capsys, "No space left on device",
+            "resume with --resume")
+
+
+@pytest.fixture(scope="module")
+def pendulum_run(tmp_path_factory) -> tuple[Path, str]:
+    """A tiny Pendulum-v1 run (no success flag) and what its progress printed."""
+    d = tmp_path_factory.mktemp("pendulum") / "run"
+    r = _cli("train", "--task", "Pendulum-v1", "--steps", "200", "--random-steps", "100", "--eval-every", "200",
+             "--eval-episodes", "1", "--sac.hidden", "16", "16", "--sac.batch-size", "32", "--buffer-size", "1000",
+             "--run-dir", str(d), cwd=d.parent)
+    assert r.returncode == 0, r.stderr
+    return d, r.stderr
+
+
+def test_env_without_success_shows_return_not_nan(pendulum_run):
+    _, err = pendulum_run
+    lines = [line for line in err.splitlines() if line.startswith("step ")]
+    assert lines and all("success" not in line and "return" in line for line in lines), err
+
+
+def test_eval_video_of_classic_control_needs_pygame_said_before_evaluating(pendulum_run, tmp_path, capsys):
+    pytest.importorskip("gymnasium")
+    try:
+        import pygame  # noqa: F401
+
+        pytest.skip("pygame is installed here")
+    except ImportError:
+        pass
+    d, _ = pendulum_run
+    rc = main(["eval", str(d), "--episodes", "1", "--video", str(tmp_path / "v.mp4")])
+    out, err = capsys.readouterr()
+    assert rc == 2 and err.count("\n") == 1 and "needs pygame" in err and "gymnasium[classic-control]" in err, err
+    assert out == ""  # refused before the evaluation ran (it prints the success line)
