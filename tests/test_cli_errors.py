@@ -269,3 +269,11 @@ def test_eval_video_of_classic_control_needs_pygame_said_before_evaluating(pendu
     out, err = capsys.readouterr()
     assert rc == 2 and err.count("\n") == 1 and "needs pygame" in err and "gymnasium[classic-control]" in err, err
     assert out == ""  # refused before the evaluation ran (it prints the success line)
+
+
+def test_experiment_dry_run_estimates_time(tmp_path, capsys):
+    argv = ["experiment", "main", "--dry-run", "--seeds", "1", "--out", str(tmp_path / "x"), "--workers", "2"]
+    assert main(argv) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("estimated time: ~") and "core-hours" in last and "with 2 at once" in last
+    assert not (tmp_path / "x").exists()

@@ -44,6 +44,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2), and each method's
+# time per env step relative to SAC: docs/experiments.md "Cost per run"
+SAC_STEPS_PER_S = {("cpu", "fp32"): 61.0, ("paper", "fp32"): 21.0, ("paper", "bf16"): 34.0, ("cpu", "bf16"): 61.0}
+COST_VS_SAC = {"sac": 1.0, "cup": 2.1, "multipolar": 1.01, "ptf": 1.11, "haar": 1.66, "mamba": 0.35}
+
+
+def estimate_line(planned, workers: int | None) -> str:
+    """A rough wall-clock estimate of the runs still to train (new ones, and the rest of resumed ones)."""
+    import os
+
+    from cuprl.training.rundir import latest_checkpoint
+
+    seconds, todo = 0.0, 0
+    for spec, state in planned:
+        if state not in ("new", "resume"):
+            continue
+        c = spec.config
+        done = 0
+        ckpt = latest_checkpoint(spec.run_dir) if state == "resume" else None
+        if ckpt is not None:
+            done = int(ckpt.stem.split("_")[1])
+        rate = SAC_STEPS_PER_S.get((c.preset, c.sac.precision), 61.0) / COST_VS_SAC.get(c.algo, 1.0)
+        seconds += max(c.steps - done, 0) / rate
+        todo += 1
+    if not todo:
+        return "estimated time: nothing left to train"
+    if workers:
+        cores = workers
+    else:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    hours = seconds / 3600
+    return (f"estimated time: ~{hours:.1f} core-hours for {todo} run(s), ~{hours / max(min(cores, todo), 1):.1f} h "
+            f"wall with {min(cores, todo)} at once (CPU rates of docs/experiments.md, 2-core reference machine; "
+            "more sources cost more; GPUs not measured)")
+
+
 def _split(value: str | None) -> list[str] | None:
     return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
@@ -80,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
                   f"sources={','.join(c.source_specs()) or '-'}"
                   + (f" beta1={c.cup.beta1:g} beta2={c.cup.beta2:g}" if c.algo == "cup" else ""))
         print(f"{args.name}: {len(runs)} runs ({', '.join(f'{v} {k}' for k, v in sorted(counts.items()))})")
+        print(estimate_line(plan(runs), args.workers))
         return 0
     if not args.device.startswith("cuda") and args.gpus_per_run:
         raise CuprlError("--gpus-per-run needs --device cuda")
