@@ -14,7 +14,7 @@ from cuprl.sources.base import ActorSource, RandomSource, SourcePolicy
 from cuprl.sources.scripted import ScriptedSource
 
 ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
-SPEC_HELP = "zoo:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy/run directory"
+SPEC_HELP = "zoo:TASK, zoo-sac:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy/run directory"
 
 
 def zoo_policy_path(task: str) -> Path:
@@ -34,6 +34,13 @@ def load_source(spec: str, observation_dim: int, action_dim: int, device: str = 
         if kind == "zoo" and rest:
             actor, _ = load_policy(zoo_policy_path(rest), device)
             source: SourcePolicy = ActorSource(actor, name=spec)
+        elif kind == "zoo-sac" and rest:  # SAC-like reshaped clones (cuprl.sources.sac_like), zoo/sac/
+            path = ZOO_DIR / "sac" / f"{rest}.safetensors"
+            if not path.exists():
+                have = ", ".join(sorted(p.stem for p in (ZOO_DIR / "sac").glob("*.safetensors"))) or "nothing yet"
+                raise CuprlError(f"the SAC-like zoo has no policy for {rest!r}; it has: {have}")
+            actor, _ = load_policy(path, device)
+            source = ActorSource(actor, name=spec)
         elif kind == "scripted" and rest:
             task, _, std = rest.partition(":")
             source = ScriptedSource(task, float(std) if std else 0.3)

@@ -1,0 +1,293 @@
+"""SAC-like zoo policies (`zoo-sac:TASK`): sources whose action distributions look like the paper's.
+
+Why: CUP's sources in the paper are SAC policies trained on their own tasks: stochastic, with mean
+log pi near SAC's equilibrium +|A| nats (target entropy -|A|; +4 for Meta-World's 4-D actions) and
+pre-tanh means that are not saturated. The DAgger clones of `zoo:TASK` (`cuprl.sources.zoo`) are
+near-deterministic (std floor 0.1) with pre-tanh means up to |33|, so their exact tanh-Gaussian
+log pi is 5-11 nats on their own states and CUP's score Q - alpha * log pi (Eq. 7) ranks them
+below the wide target policy for a reason the paper's sources never had. A `zoo-sac:TASK` policy
+keeps the clone's behaviour but gives it a converged SAC policy's shape.
+
+How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clone of the same task:
+
+1. States: `episodes` fresh-goal 500-step episodes on the task with the clone acting (tanh(mean)),
+   episode i with Gaussian action noise `noise[i % len(noise)]`, so states off its path are seen.
+   Env seeds derive_seed(seed, 3, i): no zoo training (tag 1) or evaluation (tag 2) env uses them.
+2. Mean: target pre-tanh mean L * tanh(mean_clone / L), a soft limit (L = 2: tanh(2) = 0.964, so a
+   saturated action stays near the bound). The new actor, a plain `TanhGaussianActor` of the clone's
+   architecture, starts from the clone's weights (the clone's first layer holds its folded
+   centimetre-scale relative-position features, which a raw-observation MLP learns badly from
+   scratch: see zoo.py, point 4) and is fitted by MSE on the pre-tanh mean.
+3. Std: one log-std for every action dimension and every state (the log-std rows of the last layer
+   set to weight 0, bias c: exact). c is found by bisection so that the mean exact tanh-Gaussian
+   log pi (`tanh_gaussian_log_prob` at sampled actions, fixed noise draws) over the step-1 states
+   equals `target_log_pi` (+|A| by default), on the decreasing branch of log pi(c).
+4. Measured and recorded in the card: mean log pi on the fit states and on the new policy's own
+   stochastic evaluation states, max |pre-tanh mean|, the clone's mean log pi on the same states,
+   and success over the zoo's 50 fresh-goal evaluation episodes (`zoo.evaluate_actor`, the same
+   env seeds) with the deterministic action tanh(mean) and with sampled actions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cuprl.envs.factory import make_env
+from cuprl.envs.pool import derive_seed
+from cuprl.policies.export import load_policy, policy_paths, read_card, save_policy, sha256_file
+from cuprl.policies.networks import TanhGaussianActor, tanh_gaussian_log_prob
+from cuprl.sources.zoo import _EVAL_TAG, EPISODE_STEPS, _NullExpert, _rollout, _versions, evaluate_actor
+
+MADE_BY = "SAC-like reshaping of the zoo's DAgger clone: soft-limited mean, constant std fitted to a target log pi"
+_STATES_TAG = 3  # derive_seed tag of the state-collection envs (zoo.py uses 1 and 2)
+
+
+def soft_limit(mean: torch.Tensor, limit: float) -> torch.Tensor:
+    """limit * tanh(mean / limit): identity near 0, |value| < limit everywhere."""
+    return limit * torch.tanh(mean / limit)
+
+
+def collect_states(
+    actor: TanhGaussianActor, task: str, seed: int, episodes: int, noise: Sequence[float], num_envs: int = 10
+) -> np.ndarray:
+    """States of `episodes` fresh-goal 500-step episodes of `actor`'s tanh(mean) plus action noise."""
+    envs = [make_env(task, derive_seed(seed, _STATES_TAG, i)) for i in range(min(num_envs, episodes))]
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=True).numpy().astype(np.float64)
+
+    rng = np.random.default_rng(derive_seed(seed, _STATES_TAG))
+    r = _rollout(envs, _NullExpert(actor.act_dim), policy, episodes, lambda e: noise[e % len(noise)], rng, None)
+    for env in envs:
+        env.close()
+    return r.obs
+
+
+@torch.no_grad()
+def mean_log_pi(mean: torch.Tensor, log_std: torch.Tensor, samples: int = 4, seed: int = 0) -> float:
+    """Mean over states and `samples` draws of the exact tanh-Gaussian log pi at sampled actions."""
+    gen = torch.Generator().manual_seed(seed)
+    eps = torch.randn((samples, *mean.shape), generator=gen)
+    u = mean + log_std.exp() * eps
+    return float(tanh_gaussian_log_prob(u, mean.expand_as(u), log_std.expand_as(u)).mean())
+
+
+def calibrate_log_std(mean: torch.Tensor, target: float, lo: float = -6.0, hi: float = 2.0) -> tuple[float, float]:
+    """The constant log-std c whose mean log pi at pre-tanh means `mean` is `target`: (c, log pi at c).
+
+    log pi(c) falls as the Gaussian widens, then rises again once wide samples pile up near the
+    tanh bounds (the log-det term); a grid finds the first crossing from above, bisection refines
+    it. If log pi never falls to `target` the minimiser is returned (the caller reports it).
+    """
+    n = mean.shape[0]
+    sub = mean[torch.randperm(n, generator=torch.Generator().manual_seed(0))[: min(n, 20000)]]
+
+    def f(c: float) -> float:
+        return mean_log_pi(sub, torch.full_like(sub, c))
+
+    grid = np.arange(lo, hi + 1e-9, 0.25)
+    values = [f(c) for c in grid]
+    below = [i for i, v in enumerate(values) if v <= target]
+    if not below or below[0] == 0:
+        i = int(np.argmin(values)) if not below else 0
+        return float(grid[i]), float(values[i])
+    a, b = grid[below[0] - 1], grid[below[0]]
+    for _ in range(40):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if f(m) > target else (a, m)
+    c = 0.5 * (a + b)
+    return float(c), mean_log_pi(mean, torch.full_like(mean, c))
+
+
+def fit_mean(
+    actor: TanhGaussianActor, obs: torch.Tensor, target: torch.Tensor, epochs: int, lr: float, seed: int
+) -> float:
+    """Adam on MSE(pre-tanh mean, target), cosine lr, batch 256; returns the final full-data RMSE."""
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    n, batch = obs.shape[0], 256
+    steps = max(1, n // batch)
+    total, step = epochs * steps, 0
+    actor.train()
+    for _ in range(epochs):
+        perm = torch.randperm(n, generator=gen)
+        for b in range(steps):
+            for g in opt.param_groups:
+                g["lr"] = lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * step / total)))
+            ib = perm[b * batch : (b + 1) * batch]
+            mean, _ = actor(obs[ib])
+            loss = (mean - target[ib]).pow(2).sum(-1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+    actor.eval()
+    with torch.no_grad():
+        return float((actor(obs)[0] - target).pow(2).mean().sqrt())
+
+
+def set_constant_log_std(actor: TanhGaussianActor, log_std: float) -> None:
+    """Make the actor's log-std output `log_std` at every state (last layer's log-std rows: 0, c)."""
+    last = actor.net[-1]
+    with torch.no_grad():
+        last.weight[actor.act_dim :] = 0.0
+        last.bias[actor.act_dim :] = log_std
+
+
+def evaluate_stochastic(
+    actor: TanhGaussianActor, task: str, seed: int, episodes: int = 50, num_envs: int = 10
+) -> tuple[dict[str, float], np.ndarray]:
+    """`zoo.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states."""
+    envs = [make_env(task, derive_seed(seed, _EVAL_TAG, i)) for i in range(min(num_envs, episodes))]
+    gen = torch.Generator().manual_seed(seed)
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        out = actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=False, generator=gen)
+        return out.numpy().astype(np.float64)
+
+    r = _rollout(envs, _NullExpert(actor.act_dim), policy, episodes, lambda _: 0.0, np.random.default_rng(0), None)
+    for env in envs:
+        env.close()
+    ev = {"episodes": episodes, "success_rate": float(np.mean(r.successes)), "mean_return": float(np.mean(r.returns))}
+    return ev, r.obs
+
+
+def make_sac_like_policy(
+    task: str,
+    clone_path: str | Path,
+    out_path: str | Path,
+    *,
+    limit: float = 2.0,
+    target_log_pi: float | None = None,
+    log_std: float | None = None,
+    seed: int = 0,
+    episodes: int = 30,
+    noise: Sequence[float] = (0.0, 0.1, 0.3),
+    epochs: int = 30,
+    lr: float = 3e-4,
+    eval_episodes: int = 50,
+    num_envs: int = 10,
+    command: str | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Reshape the clone at `clone_path` into a SAC-like policy for `task`, evaluate, export; return its card.
+
+    `target_log_pi` None means +|A| (SAC's equilibrium at target entropy -|A|); `log_std` given
+    skips the calibration and uses that constant. `out_path`: DIR (DIR/TASK.safetensors) or a file name.
+    """
+    start = time.perf_counter()
+    torch.manual_seed(seed)
+    clone, clone_card = load_policy(clone_path)
+    clone_weights, _ = policy_paths(clone_path)
+    act_dim = clone.act_dim
+    target_log_pi = float(act_dim) if target_log_pi is None else float(target_log_pi)
+
+    def stamp() -> str:
+        return f"[{task} {time.perf_counter() - start:6.1f}s]"
+
+    obs_np = collect_states(clone, task, seed, episodes, noise, num_envs)
+    obs = torch.from_numpy(obs_np)
+    with torch.no_grad():
+        clone_mean, clone_log_std = clone(obs)
+    target = soft_limit(clone_mean, limit)
+    log(f"{stamp()} {len(obs)} states; clone max |mean| {clone_mean.abs().max():.1f}")
+
+    actor = TanhGaussianActor(clone.obs_dim, act_dim, clone.hidden)  # default log-std bounds [-20, 2]
+    actor.net.load_state_dict(clone.net.state_dict())
+    rmse = fit_mean(actor, obs, target, epochs, lr, seed)
+    with torch.no_grad():
+        mean = actor(obs)[0]
+        act_err = float((torch.tanh(mean) - torch.tanh(clone_mean)).abs().mean())
+    log(f"{stamp()} mean fitted: pre-tanh RMSE {rmse:.3f}, mean |action - clone action| {act_err:.3f}")
+    if log_std is None:
+        log_std, _ = calibrate_log_std(mean, target_log_pi)
+    set_constant_log_std(actor, log_std)
+    with torch.no_grad():
+        mean, ls = actor(obs)
+    lp_fit = mean_log_pi(mean, ls)
+    lp_clone = mean_log_pi(clone_mean, clone_log_std)
+    log(
+        f"{stamp()} log-std {log_std:.3f} (std {math.exp(log_std):.3f}): "
+        f"mean log pi {lp_fit:.2f} (clone {lp_clone:.2f})"
+    )
+
+    ev_det = evaluate_actor(actor, task, seed, eval_episodes, num_envs)
+    ev_sto, own_np = evaluate_stochastic(actor, task, seed, eval_episodes, num_envs)
+    own = torch.from_numpy(own_np)
+    with torch.no_grad():
+        own_mean, own_ls = actor(own)
+        own_clone_mean, own_clone_ls = clone(own)
+    lp_own = mean_log_pi(own_mean, own_ls)
+    log(
+        f"{stamp()} success det {ev_det['success_rate']:.2f}, stoch {ev_sto['success_rate']:.2f}; "
+        f"mean log pi on own stochastic rollouts {lp_own:.2f}"
+    )
+    n_eval_envs = min(num_envs, eval_episodes)
+    seeds = f"derive_seed({seed}, {_EVAL_TAG}, i) for i < {n_eval_envs} (the zoo's evaluation episodes)"
+    card = {
+        "name": f"zoo-sac:{task}",
+        "task": task,
+        "made_by": MADE_BY,
+        "source_kind": "sac_like",
+        "command": command or f"python benchmarks/make_sac_zoo.py --tasks {task}",
+        "built_from": {
+            "file": f"zoo/{clone_weights.name}",
+            "name": clone_card.get("name"),
+            "sha256": sha256_file(clone_weights),
+        },
+        "limit_L": limit,
+        "log_std": log_std,
+        "std": math.exp(log_std),
+        "target_log_pi": target_log_pi,
+        "mean_log_pi_own_task": {
+            "fit_states": {"value": lp_fit, "states": len(obs)},
+            "own_stochastic_eval_states": {"value": lp_own, "states": len(own)},
+            "measure": "exact tanh-Gaussian log pi at 4 sampled actions per state, averaged",
+        },
+        "clone_mean_log_pi_same_states": {
+            "fit_states": lp_clone,
+            "own_stochastic_eval_states": mean_log_pi(own_clone_mean, own_clone_ls),
+        },
+        "max_abs_pre_tanh_mean": {
+            "fit_states": float(mean.abs().max()),
+            "own_stochastic_eval_states": float(own_mean.abs().max()),
+            "clone_fit_states": float(clone_mean.abs().max()),
+        },
+        "training": {
+            "seed": seed,
+            "episodes": episodes,
+            "noise": list(noise),
+            "state_env_seeds": f"derive_seed({seed}, {_STATES_TAG}, i) for i < {min(num_envs, episodes)}",
+            "epochs": epochs,
+            "lr": lr,
+            "init": "the clone's weights",
+            "loss": "MSE(pre-tanh mean, L * tanh(clone mean / L))",
+            "mean_rmse": rmse,
+            "mean_abs_action_change": act_err,
+        },
+        "eval": {
+            "deterministic": {**ev_det, "env_seeds": seeds},
+            "stochastic": {**ev_sto, "env_seeds": seeds, "torch_generator_seed": seed},
+            "success_rate": ev_det["success_rate"],
+            "episode_steps": EPISODE_STEPS,
+            "success": "info['success'] true at any step",
+        },
+        "versions": _versions(),
+        "build_seconds": round(time.perf_counter() - start, 1),
+    }
+    weights_path = Path(out_path)
+    if weights_path.suffix not in (".safetensors", ".json"):
+        weights_path = weights_path / f"{task}.safetensors"
+    weights_path, card_path = save_policy(weights_path.with_suffix(".safetensors"), actor, card)
+    for path in (weights_path, card_path):
+        path.chmod(0o644)
+    return read_card(card_path)
