@@ -16,3 +16,22 @@ class ConstSource(SourcePolicy):
 
     def distribution(self, obs):
         return self.m.expand(obs.shape[0], 2).clone(), self.ls.expand(obs.shape[0], 2).clone()
+
+
+class LinearSource(SourcePolicy):
+    """A source with trainable weights (requires_grad, no no_grad inside): a learner must never give it
+    gradients. Mean = a fixed random linear map of the observation; log-std -1. Action dim 2."""
+
+    def __init__(self, name, observation_dim: int = 4, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.net = torch.nn.Linear(observation_dim, 2)
+        with torch.no_grad():
+            self.net.weight.copy_(torch.randn(2, observation_dim, generator=g) * 0.5)
+            self.net.bias.copy_(torch.randn(2, generator=g) * 0.5)
+        self.name, self.observation_dim, self.action_dim = name, observation_dim, 2
+
+    def parameters(self):
+        return list(self.net.parameters())
+
+    def distribution(self, obs):
+        return self.net(obs), torch.full((obs.shape[0], 2), -1.0)
