@@ -1,34 +1,57 @@
-"""`cuprl demo` end to end with a tiny budget: real Meta-World, real training, every report file."""
+"""`cuprl demo` end to end with a tiny budget: real Meta-World, real training, the report and the verdict."""
 
+import json
+import os
 import subprocess
 import sys
 
+from cuprl.experiments.verdict import compare, success_auc
 
-def test_demo_tiny_budget_writes_every_report_file(tmp_path):
+ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "600",
+        "--eval-every", "300", "--eval-episodes", "1", "--seeds", "2"]
+
+
+def test_demo_tiny_budget_writes_the_report_and_verdict(tmp_path):
     out = tmp_path / "demo"
-    r = subprocess.run(
-        [sys.executable, "-m", "cuprl.cli.main", "demo", "--target", "push-wall-v3", "--sources",
-         "scripted:reach-v3,scripted:push-v3", "--steps", "600", "--eval-every", "300", "--eval-episodes", "1",
-         "--out", str(out)],
-        capture_output=True, text=True, timeout=600, env={**__import__("os").environ, "MUJOCO_GL": "egl"},
-    )
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    r = subprocess.run([sys.executable, "-m", "cuprl.cli.main", *ARGS, "--out", str(out)],
+                       capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
-    for name in ("success_rate.png", "return.png", "cup_selection.png", "report.md", "summary.json"):
+    for name in ("success_rate.png", "return.png", "report.md", "summary.json", "demo.json"):
         assert (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
-    assert "| CUP" in report and "| SAC |" in report and "success_rate.png" in report
+    assert "## Transfer verdict" in report and "area under the success curve" in report
     assert (out / "cup_final.mp4").exists() or "video: skipped" in report
     for algo in ("cup", "sac"):
-        assert (out / "runs" / f"{algo}-s0" / "policy.safetensors").exists()
-    # a second call finds both runs finished and only rebuilds the report
-    r2 = subprocess.run([sys.executable, "-m", "cuprl.cli.main", "demo", "--target", "push-wall-v3", "--sources",
-                         "scripted:reach-v3,scripted:push-v3", "--steps", "600", "--eval-every", "300",
-                         "--eval-episodes", "1", "--out", str(out), "--no-video"],
-                        capture_output=True, text=True, timeout=300)
+        for seed in (0, 1):
+            assert (out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}" / "policy.safetensors").exists()
+    saved = json.loads((out / "demo.json").read_text())
+    assert saved["comparison"]["verdict"] in ("ahead", "behind", "indistinguishable")
+    assert len(saved["comparison"]["ref_auc"]) == 2 and "CUP" in r.stderr
+    # a second call finds every run finished, rebuilds the report and keeps the first call's wall time
+    r2 = subprocess.run([sys.executable, "-m", "cuprl.cli.main", *ARGS, "--out", str(out), "--no-video"],
+                        capture_output=True, text=True, timeout=300, env=env)
     assert r2.returncode == 0, r2.stderr[-2000:]
+    assert json.loads((out / "demo.json").read_text())["wall_s"] == saved["wall_s"]
 
 
 def test_demo_bad_source_is_one_line_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cuprl.cli.main", "demo", "--sources", "zoo:nope-v3",
                         "--out", str(tmp_path / "d")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.strip().count("\n") == 0
+    assert not (tmp_path / "d").exists()
+
+
+def test_success_auc_is_the_mean_over_evaluations_up_to_a_step():
+    assert success_auc({2500: 0.0, 5000: 0.5, 7500: 1.0, 10000: 0.0}, 7500) == 0.5
+
+
+def test_verdict_by_hand():
+    ahead = compare("t", "CUP", "SAC", [0.3, 0.4, 0.5], [0.0, 0.0, 0.1], 100)
+    assert ahead.verdict == "ahead" and ahead.poi == 1.0 and abs(ahead.diff - (0.4 - 1 / 30)) < 1e-12
+    assert ahead.diff_ci[0] > 0 and "ahead of SAC" in ahead.sentence()
+    same = compare("t", "CUP", "SAC", [0.0, 0.5, 0.1], [0.1, 0.4, 0.0], 100)
+    assert same.verdict == "indistinguishable" and same.diff_ci[0] < 0 < same.diff_ci[1]
+    assert compare("t", "CUP", "SAC", [0.0, 0.0, 0.0], [0.2, 0.3, 0.4], 100).verdict == "behind"
+    # ties count 1/2: equal arms give P = 0.5
+    assert compare("t", "CUP", "SAC", [0.0, 0.0], [0.0, 0.0], 100).poi == 0.5

@@ -42,7 +42,7 @@ def test_every_experiment_expands_to_its_listed_size_and_layout(tmp_path):
     expected = {  # (tasks, methods) per experiment; seeds default to 6
         "main": (6, 2 + extra), "six-sources": (6, 1 + extra), "source-sets": (1, 3), "random-sources": (1, 9),
         "hyperparams": (1, 9), "push-on-push": (1, 2), "harder-tasks": (2, 2),
-        "guided-exploration": (2, 3), "preset-search": (1, 5),
+        "guided-exploration": (2, 3), "preset-search": (1, 5), "demo": (1, 2),
     }
     assert set(EXPERIMENTS) == set(expected)
     for name, (tasks, methods) in expected.items():

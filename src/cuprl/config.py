@@ -53,8 +53,6 @@ class CUPConfig:
     """exact: closed-form KL of the pre-tanh Gaussians summed over dims; authors: their code's formula"""
     guided_exploration: float = 0.0
     """beyond the paper (QMP/IOB idea): probability of acting with the guidance policy's sample"""
-    source_mean_limit: float | None = 3.0
-    """clamp sources' pre-tanh means to +-this (tanh(3) = 0.995); None keeps them raw (see docs/design.md)"""
     score_precision: Literal["fp32", "bf16"] = "fp32"
     """bf16 runs the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost) under autocast"""
     score_log_prob: Literal["tanh", "gaussian"] = "tanh"
@@ -190,15 +188,17 @@ class TrainConfig:
     algo: Literal["sac", "cup", "multipolar", "ptf", "haar", "mamba"] = "sac"
     """sac; cup; or the baselines multipolar, ptf, haar, mamba (docs/baselines.md); all but sac need --sources"""
     preset: Literal["cpu", "paper"] = "cpu"
-    """which preset filled the defaults (set with --preset; recorded in config.json)"""
+    """defaults to start from: cpu (2-core machines, docs) or paper (the paper's table; GPUs)"""
     steps: int = 200_000
     """total environment transitions"""
     seed: int = 0
+    """seeds python, numpy, torch, every env copy, the replay sampling and the random actions"""
     run_dir: str | None = None
-    """default: runs/TASK-ALGO-sSEED"""
+    """where the run is written (None: runs/TASK-ALGO-sSEED)"""
     resume: bool = False
     """continue from the run directory's latest checkpoint"""
     device: str = "cpu"
+    """torch device: cpu, cuda, cuda:1, ..."""
     sources: tuple[str, ...] = ()
     """source specs, comma- or space-separated: zoo:TASK, scripted:TASK[:STD], random[:SEED], or a path"""
     num_envs: int = 1
@@ -208,11 +208,16 @@ class TrainConfig:
     random_steps: int = 5_000
     """transitions of uniform-random actions before the policy acts (paper: 50k)"""
     buffer_size: int = 1_000_000
+    """replay capacity in transitions (at least --sac.batch-size)"""
     eval_every: int = 10_000
     """transitions between evaluations (and checkpoints)"""
     eval_episodes: int = 10
+    """deterministic episodes per evaluation, fresh goals; success = info['success'] at any step"""
     checkpoint_every: int | None = None
     """transitions between checkpoints; None means at every evaluation"""
+    source_mean_limit: float | None = 3.0
+    """clamp every source's pre-tanh means to +-this for every method that reuses sources (tanh(3) = 0.995);
+    None keeps them raw (docs/design.md)"""
     fixed_goals: bool = False
     """use Meta-World MT1's 50 pre-drawn goals instead of fresh goals every episode"""
     torch_threads: int | None = None
@@ -269,7 +274,10 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
-    sac_d, cup_d = d.pop("sac", {}), d.pop("cup", {})
+    sac_d, cup_d = d.pop("sac", {}), dict(d.pop("cup", {}))
+    if "source_mean_limit" in cup_d:  # configs from before the limit was shared by every method
+        limit = cup_d.pop("source_mean_limit")
+        d.setdefault("source_mean_limit", limit)
     sac = SACConfig(**{**sac_d, "hidden": tuple(sac_d.get("hidden", SACConfig().hidden))})
     cup = CUPConfig(**cup_d)
     # configs written before the baselines existed have no such sections: their defaults apply

@@ -1,146 +1,162 @@
-"""`cuprl demo`: CUP and SAC side by side on a Meta-World task with shipped zoo sources, and a report.
+"""`cuprl demo`: the main job. CUP and SAC on a Meta-World task with shipped zoo sources, several seeds
+each, through the same pipeline as every experiment (grid -> sweep -> report), then a verdict.
 
-One process per core, each with one torch thread (FACTS §3: two threads per process on 2 cores
-contend badly). The report folder gets success curves, CUP's selection fractions, a summary table
-(terminal and report.md) and a short video of the final CUP policy when offscreen rendering works.
-A demo folder that exists is continued: finished runs are kept, interrupted ones resume.
+The demo is the `demo` experiment of `cuprl.experiments.grid` with the cpu preset's settings (chosen
+by the documented search of benchmarks/results/preset_search/), a short budget and frequent
+evaluations. Its report is `cuprl report`'s (curves with 95% bootstrap bands across seeds, IQM,
+P(improvement)) plus the transfer verdict of `cuprl.experiments.verdict` on the area under the
+success curve. An existing --out folder is continued: finished runs are kept, interrupted ones resume.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
+import json
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cuprl.config import TrainConfig, preset
 from cuprl.errors import CuprlError
 
 DEFAULT_TARGET = "hammer-v3"
 DEFAULT_SOURCES = ("zoo:reach-v3", "zoo:push-v3", "zoo:pick-place-v3")
-# Beyond the paper: within a 20-minute CPU budget, plain CUP and SAC are indistinguishable on
-# Meta-World (FACTS §7: 40-60k steps); acting with the guidance half the time is what shows the
-# sources' value that early. `--guided-exploration 0` runs the paper's CUP.
-DEFAULT_GUIDED_EXPLORATION = 0.5
-# Eq. (7) scores candidates by Q - alpha * log pi; narrow sources lose to the wide target policy until
-# alpha is small, which at the default start (1.0) takes ~25k steps here (alpha 0.02 at 25k): a 20-min
-# budget must start lower. Both arms use the same value.
-DEFAULT_INIT_TEMPERATURE = 0.1
 
 
 @dataclass
 class DemoConfig:
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
-    steps: int = 25_000
-    seeds: int = 1
+    steps: int = 20_000
+    seeds: int = 3
+    seed_start: int = 0
     preset: str = "cpu"
     device: str = "cpu"
     out: str = "demo"
-    eval_every: int = 5_000
+    eval_every: int = 2_500
     eval_episodes: int = 10
     workers: int = field(default_factory=lambda: max(1, min(os.cpu_count() or 1, 8)))
     video: bool = True
-    guided_exploration: float = DEFAULT_GUIDED_EXPLORATION
-    init_temperature: float = DEFAULT_INIT_TEMPERATURE
     cup_overrides: dict = field(default_factory=dict)
+    """CUPConfig fields to change from the preset (e.g. {"guided_exploration": 0.5})"""
+    sac_overrides: dict = field(default_factory=dict)
+    """SACConfig fields to change from the preset, for both arms (e.g. {"init_temperature": 1.0})"""
 
-    @property
-    def cup_label(self) -> str:
-        return "CUP" if self.guided_exploration == 0 else f"CUP+guided({self.guided_exploration:g})"
-
-
-def run_configs(demo: DemoConfig) -> list[TrainConfig]:
-    runs = []
-    for seed in range(demo.seeds):
-        for algo in ("cup", "sac"):
-            cfg = preset(demo.preset, algo)
-            cfg = dataclasses.replace(
-                cfg, task=demo.target, algo=algo, steps=demo.steps, seed=seed, device=demo.device,
-                run_dir=str(Path(demo.out) / "runs" / f"{algo}-s{seed}"), eval_every=demo.eval_every,
-                eval_episodes=demo.eval_episodes, progress=False, torch_threads=1,
-                sources=tuple(demo.sources) if algo == "cup" else (),
-                random_steps=min(cfg.random_steps, demo.steps // 4),
-                cup=dataclasses.replace(cfg.cup, guided_exploration=demo.guided_exploration, **demo.cup_overrides),
-                sac=dataclasses.replace(cfg.sac, init_temperature=demo.init_temperature),
-            )
-            cfg.cup.kl_start = min(cfg.cup.kl_start, demo.steps // 2)
-            runs.append(cfg)
-    return runs
+    def seed_list(self) -> list[int]:
+        return list(range(self.seed_start, self.seed_start + self.seeds))
 
 
-def _worker(cfg: TrainConfig, progress) -> dict:
-    import torch
+def demo_runs(demo: DemoConfig):
+    """The demo's runs: the `demo` grid on the chosen target and sources, one CUP and one SAC run per seed."""
+    from cuprl.experiments.grid import expand
 
-    from cuprl.training.loop import train
-    from cuprl.training.rundir import read_config
+    def configure(cfg):
+        return dataclasses.replace(
+            cfg, eval_episodes=demo.eval_episodes, sources=tuple(demo.sources) if cfg.algo != "sac" else (),
+            cup=dataclasses.replace(cfg.cup, **demo.cup_overrides),
+            sac=dataclasses.replace(cfg.sac, **demo.sac_overrides),
+        )
 
-    torch.set_num_threads(1)
-    run_dir = Path(cfg.run_dir)
-    if (run_dir / "policy.json").exists():
-        import json
-
-        card = json.loads((run_dir / "policy.json").read_text())
-        if card.get("env_steps", 0) >= cfg.steps:
-            progress[cfg.run_dir] = (cfg.steps, card["eval"].get("success_rate"))
-            return {"run_dir": cfg.run_dir, "skipped": True}
-    if (run_dir / "config.json").exists():
-        read_config(run_dir)
-        cfg = dataclasses.replace(cfg, resume=True)
-
-    def report(step: int, last_eval: dict) -> None:
-        progress[cfg.run_dir] = (step, last_eval.get("success_rate"))
-
-    try:
-        return train(cfg, on_progress=report)
-    except CuprlError as e:
-        return {"run_dir": cfg.run_dir, "error": str(e)}
+    return expand("demo", out=Path(demo.out) / "runs", preset_name=demo.preset, steps=demo.steps,
+                  seeds=demo.seed_list(), device=demo.device, tasks=[demo.target], eval_every=demo.eval_every,
+                  configure=configure)
 
 
 def run_demo(demo: DemoConfig) -> Path:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from cuprl.envs.factory import EnvSpec, make_env, validate_task
+    from cuprl.experiments.paper_report import build_report
+    from cuprl.experiments.sweep import run_sweep
     from cuprl.sources.specs import load_sources
 
     validate_task(demo.target)
     spec = EnvSpec.of(demo.target, make_env(demo.target, 0))
     load_sources(list(demo.sources), spec.observation_dim, spec.action_dim)  # fail fast, before any process
-    out = Path(demo.out)
-    out.mkdir(parents=True, exist_ok=True)
-    configs = run_configs(demo)
-    console = Console(stderr=True)
-    console.print(f"cuprl demo: {demo.cup_label} vs SAC on {demo.target}, sources {', '.join(demo.sources)}, "
-                  f"{demo.steps} steps x {demo.seeds} seed(s), {demo.workers} worker processes -> {out}/")
-    t0 = time.time()
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        progress = manager.dict()
-        with ctx.Pool(demo.workers) as pool, Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[sps]} steps/s  success {task.fields[success]}"), TimeElapsedColumn(),
-            console=console,
-        ) as bar:
-            tasks = {c.run_dir: bar.add_task(f"{c.algo:>3} seed {c.seed}", total=c.steps, sps="-", success="-")
-                     for c in configs}
-            pending = [pool.apply_async(_worker, (c, progress)) for c in configs]
-            last = {c.run_dir: (0, time.time()) for c in configs}
-            while not all(p.ready() for p in pending):
-                time.sleep(1.0)
-                for run_dir, (step, success) in dict(progress).items():
-                    s0, t_prev = last[run_dir]
-                    sps = (step - s0) / max(time.time() - t_prev, 1e-6)
-                    if step != s0:
-                        last[run_dir] = (step, time.time())
-                    bar.update(tasks[run_dir], completed=step, sps=f"{sps:.0f}" if step != s0 else "-",
-                               success="-" if success is None else f"{success:.2f}")
-            results = [p.get() for p in pending]
-    errors = [r for r in results if "error" in r]
-    if errors:
-        raise CuprlError("; ".join(f"{Path(r['run_dir']).name}: {r['error']}" for r in errors))
-    from cuprl.experiments.report import write_demo_report
+    runs = demo_runs(demo)
+    for r in runs:  # every value checked before a process starts or a folder is made
+        from cuprl.validation import validate_train_config
 
-    return write_demo_report(demo, configs, out, time.time() - t0, console)
+        validate_train_config(r.config)
+    out = Path(demo.out)
+    console = Console(stderr=True, soft_wrap=True)
+    cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
+    console.print(f"cuprl demo: CUP vs SAC on {demo.target}, sources {', '.join(demo.sources)}, {demo.steps} env "
+                  f"steps x seeds {demo.seed_list()}, evaluation every {demo.eval_every} steps, {demo.workers} "
+                  f"worker processes -> {out}/", highlight=False)
+    console.print(f"  CUP: {cup_settings(cup_cfg)}", highlight=False)
+    t0 = time.time()
+    summary = run_sweep(runs, workers=demo.workers, ea=True, console=console)
+    failed = {k: r.get("error") for k, r in summary.runs.items() if r["status"] == "failed"}
+    if failed:
+        raise CuprlError("; ".join(f"{k}: {e}" for k, e in failed.items()))
+    trained = summary.count("done") > 0
+    out.mkdir(parents=True, exist_ok=True)
+    report = build_report([out / "runs"], out, console=console)
+    wall = time.time() - t0
+    return write_demo_summary(demo, runs, out, wall, trained, console, report)
+
+
+def cup_settings(cfg) -> str:
+    c, s = cfg.cup, cfg.sac
+    return (f"initial temperature {s.init_temperature:g}, KL from {c.kl_start} steps, Eq. 7 log-density "
+            f"{c.score_log_prob}, scoring in {c.score_precision}, guided exploration {c.guided_exploration:g}, "
+            f"source mean limit {cfg.source_mean_limit}")
+
+
+def write_demo_summary(demo: DemoConfig, runs, out: Path, wall_s: float, trained: bool, console, report: Path
+                       ) -> Path:
+    """The verdict (CUP vs SAC on the area under the success curve), appended to report.md, printed, and
+    saved in demo.json; and a video of one final CUP policy."""
+    from cuprl.experiments.paper_report import find_runs, group_runs
+    from cuprl.experiments.verdict import compare, success_auc
+
+    records, _ = find_runs([out / "runs"])
+    by = group_runs(records).get(demo.target, {})
+    if "cup" not in by or "sac" not in by:
+        raise CuprlError(f"{out}: the demo needs finished cup and sac runs on {demo.target}")
+    up_to = min(r.last_step for recs in by.values() for r in recs)
+    aucs = {m: [success_auc(r.series("eval/success_rate"), up_to) for r in by[m]] for m in ("cup", "sac")}
+    cmp = compare(demo.target, "CUP", "SAC", aucs["cup"], aucs["sac"], up_to)
+    # Wall time: this call's, when it trained; a call that only rebuilt the report keeps the earlier figure.
+    previous = out / "demo.json"
+    if not trained and previous.exists():
+        try:
+            wall_s = float(json.loads(previous.read_text()).get("wall_s", wall_s))
+        except (json.JSONDecodeError, ValueError):
+            pass
+    video_line = "video: skipped (--no-video)"
+    if demo.video:
+        video_line = _video(by["cup"][0].path, demo.target, out, console)
+    cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
+    lines = [
+        "", "## Transfer verdict", "",
+        f"**{cmp.sentence()}**", "",
+        f"Seeds {demo.seed_list()}; per-seed AUC CUP {[round(v, 3) for v in cmp.ref_auc]}, SAC "
+        f"{[round(v, 3) for v in cmp.other_auc]}. CUP: {cup_settings(cup_cfg)}; sources {', '.join(demo.sources)}. "
+        f"Wall time of the command that trained the runs: {wall_s / 60:.1f} min. The digits differ from one CPU "
+        "to another (floating-point results drift after a few thousand steps); the verdict is what is meant to "
+        "hold, and is checked on a second group of seeds (`--seed-start 3`).", "", video_line, "",
+    ]
+    with report.open("a") as f:
+        f.write("\n".join(lines))
+    (out / "demo.json").write_text(json.dumps({
+        "demo": dataclasses.asdict(demo), "wall_s": wall_s, "comparison": cmp.to_dict(),
+    }, indent=2, default=str) + "\n")
+    console.print(cmp.sentence(), highlight=False)
+    console.print(f"report: {report}", highlight=False)
+    return report
+
+
+def _video(run_dir: Path, task: str, out: Path, console) -> str:
+    try:
+        from cuprl.analysis.video import record_episode
+        from cuprl.policies.export import load_policy
+        from cuprl.training.evaluate import actor_policy
+
+        actor, _ = load_policy(run_dir)
+        v = record_episode(actor_policy(actor), task, 0, out / "cup_final.mp4")
+        return f"video: cup_final.mp4 (success {v['success']:.0f}, return {v['return']:.0f})"
+    except CuprlError as e:
+        console.print(f"notice: no video, {e}", highlight=False)
+        return f"video: skipped ({e})"

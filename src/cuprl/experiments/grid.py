@@ -182,6 +182,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("guided-exploration", "beyond the paper: CUP acting with the guidance policy's sample with "
                    "probability 0.5 (QMP/IOB) vs plain CUP and SAC, all at initial temperature 0.1 (as the "
                    "demo), on hammer and push-wall", ("hammer-v3", "push-wall-v3"), _guided_variants),
+        Experiment("demo", "the main job (`cuprl demo`): CUP with sources reach/push/pick-place vs SAC on hammer-v3 at "
+                   "the cpu preset's settings", ("hammer-v3",), _cup_and_sac),
         Experiment("preset-search", "the cpu preset's CUP and SAC settings (initial temperature, Eq. 7's "
                    "log-density) searched on hammer-v3", ("hammer-v3",), _preset_search_variants),
         Experiment("harder-tasks", "bin-picking and stick-pull, less related to the sources", HARDER_TARGETS,

@@ -464,7 +464,8 @@ def run_sweep(
     live = show_progress and console.is_terminal
     bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, disable=not live)
-    last_line = time.monotonic()
+    last_line = t_start = time.monotonic()
+    todo_steps = {key: specs[key].config.steps for key in todo}
     bars: dict[str, Any] = {}
     last_write = time.monotonic()
     try:
@@ -511,7 +512,8 @@ def run_sweep(
                           f"pending {summary.count('pending') + summary.count('queued')}")
                 bar.update(overall, completed=finals, info=counts)
                 if show_progress and not live and time.monotonic() - last_line > 60.0:  # logs: a heartbeat
-                    console.print(f"runs of {len(runs)}: {counts}", highlight=False)
+                    console.print(f"runs of {len(runs)}: {counts}  {_eta(summary, todo_steps, t_start)}",
+                                  highlight=False)
                     last_line = time.monotonic()
                 if changed or time.monotonic() - last_write > 5.0:
                     write_status()
@@ -529,6 +531,17 @@ def run_sweep(
     console.print(f"sweep {runs[0].experiment}: {summary.count('done')} trained, {summary.count('skipped')} already "
                   f"finished, {summary.count('failed')} failed -> {summary.status_path}", highlight=False)
     return summary
+
+
+def _eta(summary: SweepSummary, todo_steps: dict[str, int], t_start: float) -> str:
+    """'env steps A/B, R steps/s, ETA M min' over the runs this sweep trains, from their reported steps
+    (a resumed run counts its earlier steps as done now, so its first minutes overstate the rate)."""
+    total = sum(todo_steps.values())
+    done = sum(steps if summary.runs[key]["status"] in FINAL_STATES else int(summary.runs[key].get("step") or 0)
+               for key, steps in todo_steps.items())
+    rate = done / max(time.monotonic() - t_start, 1e-9)
+    eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
+    return f"env steps {done}/{total}, {rate:.0f} steps/s, {eta}"
 
 
 def plan(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, str]]:

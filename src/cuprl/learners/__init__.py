@@ -11,7 +11,7 @@ from cuprl.learners.haar import HAARLearner
 from cuprl.learners.multipolar import MultipolarLearner
 from cuprl.learners.ptf import PTFLearner
 from cuprl.learners.sac import SACLearner
-from cuprl.sources.base import SourcePolicy
+from cuprl.sources.base import SourcePolicy, limit_source_means
 
 ALGOS = ("sac", "cup", "multipolar", "ptf", "haar", "mamba")
 SOURCE_ALGOS = ("cup", "multipolar", "ptf", "haar", "mamba")
@@ -19,6 +19,7 @@ SOURCE_ALGOS = ("cup", "multipolar", "ptf", "haar", "mamba")
 
 
 def make_learner(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> SACLearner:
+    """The learner `cfg.algo` names; source-reusing ones get `sources` with `cfg.source_mean_limit` applied."""
     if cfg.algo == "mamba":
         raise ValueError(
             "mamba is on-policy and has no SAC-family learner: train it with cuprl.training.loop.train "
@@ -26,6 +27,7 @@ def make_learner(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[Sou
         )
     if cfg.algo == "sac":
         return SACLearner(obs_dim, act_dim, cfg.sac, cfg.device)
+    sources = limit_source_means(sources, cfg.source_mean_limit)
     if cfg.algo == "cup":
         return CUPLearner(obs_dim, act_dim, cfg.sac, cfg.cup, sources, cfg.device)
     if cfg.algo == "multipolar":

@@ -140,16 +140,10 @@ class CUPLearner(SACLearner):
 
     @torch.no_grad()
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every source's pre-tanh (mean, log_std) at `obs`, stacked (B, n, A).
-
-        Means are clamped to +-cup.source_mean_limit: a behaviour-cloned or SAC-trained source often
-        has pre-tanh means of 10-30 where its actions saturate. Past +-3 the action moves by < 0.5%,
-        but log pi (in Eq. 7's score) and the KL grow without bound and swamp everything else.
-        """
+        """Every source's pre-tanh (mean, log_std) at `obs`, stacked (B, n, A). (Built by `make_learner`,
+        the sources already have TrainConfig.source_mean_limit applied: `MeanLimitedSource`.)"""
         outs = [s.distribution(obs) for s in self.sources]
         mean = torch.stack([m for m, _ in outs], dim=1)
-        if self.cup.source_mean_limit is not None:
-            mean = mean.clamp(-self.cup.source_mean_limit, self.cup.source_mean_limit)
         return {"source_mean": mean, "source_log_std": torch.stack([ls for _, ls in outs], dim=1)}
 
     def guidance(

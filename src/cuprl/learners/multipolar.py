@@ -63,7 +63,7 @@ from cuprl.errors import CuprlError
 from cuprl.learners.sac import SACLearner
 from cuprl.policies.export import policy_paths, read_card, read_verified_tensors
 from cuprl.policies.networks import mlp, sample_tanh_gaussian
-from cuprl.sources.base import SourcePolicy
+from cuprl.sources.base import SourcePolicy, limit_source_means
 
 KIND = "multipolar"
 AGGREGATIONS = ("action", "pretanh", "original")
@@ -243,6 +243,7 @@ class MultipolarLearner(SACLearner):
             "action_clip": self.mp.action_clip,
             "source_names": [s.name for s in self.sources],
             "source_specs": self.source_specs,
+            "source_mean_limit": getattr(self.sources[0], "mean_limit", None),
             "note": "acts through its source policies: load with cuprl.learners.multipolar.load_multipolar_policy",
         }
 
@@ -272,7 +273,8 @@ def load_multipolar_policy(
                 f"{card_path}: this MULTIPOLAR policy acts through source policies that were given as Python "
                 "objects (the card has no source specs); load it with load_multipolar_policy(path, sources=[...])"
             )
-        sources = load_sources(list(specs), obs_dim, act_dim, str(device))
+        sources = limit_source_means(load_sources(list(specs), obs_dim, act_dim, str(device)),
+                                     card.get("source_mean_limit"))
     if [s.name for s in sources] != names:
         raise CuprlError(f"{card_path}: the policy was trained with sources {names}, got {[s.name for s in sources]}")
     actor = MultipolarActor(

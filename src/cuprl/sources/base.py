@@ -39,6 +39,32 @@ class SourcePolicy(ABC):
             )
 
 
+class MeanLimitedSource(SourcePolicy):
+    """A source whose pre-tanh means are clamped to +-`mean_limit` (not in the paper; docs/design.md).
+
+    Behaviour-cloned or SAC-trained sources often output pre-tanh means of 10-30 where their actions
+    saturate. Past +-3 the action moves by < 0.5% (tanh(3) = 0.995), but log pi (CUP's Eq. 7 score) and
+    any KL toward the source (CUP, PTF) grow without bound. Every learner that reuses sources gets the
+    same limited sources from `make_learner`, so no method is handicapped by the raw means.
+    """
+
+    def __init__(self, source: SourcePolicy, mean_limit: float):
+        self.source, self.mean_limit = source, float(mean_limit)
+        self.name, self.observation_dim, self.action_dim = source.name, source.observation_dim, source.action_dim
+
+    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.source.distribution(obs)
+        return mean.clamp(-self.mean_limit, self.mean_limit), log_std
+
+
+def limit_source_means(sources: list[SourcePolicy], mean_limit: float | None) -> list[SourcePolicy]:
+    """`sources` with their pre-tanh means clamped to +-mean_limit (None: unchanged)."""
+    if mean_limit is None:
+        return list(sources)
+    return [s if isinstance(s, MeanLimitedSource) and s.mean_limit == mean_limit else MeanLimitedSource(s, mean_limit)
+            for s in sources]
+
+
 class ActorSource(SourcePolicy):
     """A cuprl tanh-Gaussian actor (an exported policy, a run directory's policy, or a zoo entry)."""
 
