@@ -28,7 +28,8 @@ SOURCES = ("random:1", "random:2", "random:3")
 
 
 def make_trainer(preset_name: str, variant: str, precision: str, tmp: str) -> Trainer:
-    """`variant` is an algo name, optionally with `+bf16score` (CUP's scoring pass under bf16 autocast)."""
+    """`variant` is an algo name, optionally with `+bf16score` or `+fp32score` (CUP's scoring precision;
+    plain `cup` uses the preset's default)."""
     algo, _, option = variant.partition("+")
     cfg = preset(preset_name, algo)
     random_steps = 2000 if preset_name == "cpu" else 5000
@@ -36,7 +37,7 @@ def make_trainer(preset_name: str, variant: str, precision: str, tmp: str) -> Tr
         cfg, task="push-wall-v3", algo=algo, steps=10**9, run_dir=f"{tmp}/{variant}", progress=False,
         random_steps=random_steps, buffer_size=100_000, torch_threads=torch.get_num_threads(),
         sources=SOURCES if algo != "sac" else (),
-        cup=dataclasses.replace(cfg.cup, kl_start=0, score_precision="bf16" if option == "bf16score" else "fp32"),
+        cup=dataclasses.replace(cfg.cup, kl_start=0, **({"score_precision": option[:4]} if option else {})),
         ptf=dataclasses.replace(cfg.ptf, option_start=0),
         sac=dataclasses.replace(cfg.sac, precision=precision),
     )
@@ -61,7 +62,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--algos", nargs="+", default=["sac", "cup"],
-                   help="SAC first: the others are timed against it; cup+bf16score = CUP with bf16 scoring")
+                   help="SAC first: the others are timed against it; cup+bf16score / cup+fp32score set "
+                   "CUP's scoring precision")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rows = []

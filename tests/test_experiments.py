@@ -42,7 +42,7 @@ def test_every_experiment_expands_to_its_listed_size_and_layout(tmp_path):
     expected = {  # (tasks, methods) per experiment; seeds default to 6
         "main": (6, 2 + extra), "six-sources": (6, 1 + extra), "source-sets": (1, 3), "random-sources": (1, 9),
         "hyperparams": (1, 9), "push-on-push": (1, 2), "harder-tasks": (2, 2),
-        "guided-exploration": (2, 3), "preset-search": (1, 5), "demo": (1, 2),
+        "guided-exploration": (2, 3), "preset-search": (1, 6), "demo": (1, 2),
     }
     assert set(EXPERIMENTS) == set(expected)
     for name, (tasks, methods) in expected.items():
@@ -278,3 +278,27 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
                             for s in range(3) for i in range(5)])
     assert rows[("hammer-v3", "cup")]["auc"] == pytest.approx(expected_auc)
     assert ("rliable not used" in md) != use_rliable
+
+
+def test_status_of_a_killed_driver_is_reported_stale(tmp_path):
+    import subprocess
+    import sys
+
+    from cuprl.experiments.sweep import stale_status
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    status = {"driver_pid": dead.pid, "updated": "x", "runs": {"t/cup/s0": {"status": "running"}}}
+    (tmp_path / STATUS_FILE).write_text(json.dumps(status))
+    assert "not running" in stale_status(tmp_path)
+    status["driver_pid"] = os.getpid()  # a live driver: nothing to report
+    (tmp_path / STATUS_FILE).write_text(json.dumps(status))
+    assert stale_status(tmp_path) is None
+
+
+def test_report_labels_a_guided_cup_run_apart_from_paper_cup():
+    from cuprl.experiments.paper_report import default_label
+
+    assert default_label({"algo": "cup", "cup": {"guided_exploration": 0.5}}) == "cup+ge0.5"
+    assert default_label({"algo": "cup", "cup": {"guided_exploration": 0.0}}) == "cup"
+    assert default_label({"algo": "sac"}) == "sac"

@@ -106,7 +106,11 @@ def run(args: argparse.Namespace) -> int:
                   device=args.device, precision=args.precision, tasks=_split(args.tasks),
                   methods=_split(args.methods), eval_every=args.eval_every)
     if args.dry_run:
-        from cuprl.experiments.sweep import plan
+        from cuprl.experiments.sweep import plan, stale_status, sweep_root
+
+        notice = stale_status(sweep_root(runs))
+        if notice:
+            print(f"notice: {notice}")
 
         counts: dict[str, int] = {}
         for spec, state in plan(runs):

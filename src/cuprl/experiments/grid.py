@@ -148,7 +148,8 @@ def _guided_variants() -> tuple[Variant, ...]:
 
 def _preset_search_variants() -> tuple[Variant, ...]:
     # The cpu preset's CUP settings, searched on hammer-v3 only (issue: never tune on the evaluation tasks):
-    # initial temperature (SAC's shared setting, searched for SAC too) x the log-density in Eq. 7's score.
+    # initial temperature (SAC's shared setting, searched for SAC too) x the log-density in Eq. 7's score,
+    # and the source kind: the DAgger clones (zoo:) or the SAC-like policies (zoo-sac:) with the paper's scoring.
     bf16 = {"score_precision": "bf16"}
     return (Variant("sac-t1", "sac", sac={"init_temperature": 1.0}),
             Variant("sac-t0.1", "sac", sac={"init_temperature": 0.1}),
@@ -157,7 +158,9 @@ def _preset_search_variants() -> tuple[Variant, ...]:
             Variant("cup-gauss-t0.1", "cup", MAIN_SOURCES, {"score_log_prob": "gaussian", **bf16},
                     {"init_temperature": 0.1}),
             Variant("cup-gauss-t1", "cup", MAIN_SOURCES, {"score_log_prob": "gaussian", **bf16},
-                    {"init_temperature": 1.0}))
+                    {"init_temperature": 1.0}),
+            Variant("cup-zoosac-tanh-t0.1", "cup", tuple(s.replace("zoo:", "zoo-sac:") for s in MAIN_SOURCES),
+                    {"score_log_prob": "tanh", **bf16}, {"init_temperature": 0.1}))
 
 
 def _cup_and_sac() -> tuple[Variant, ...]:

@@ -60,6 +60,13 @@ class RunRecord:
         return int(self.rows[-1]["step"]) if self.rows else 0
 
 
+def default_label(cfg: dict) -> str:
+    """A run's label when no experiment named it: its algo, and for CUP the guided-exploration rate if any
+    (a CUP arm that acts with the guidance is not the paper's CUP and must not be labelled as it)."""
+    ge = float(cfg.get("cup", {}).get("guided_exploration", 0.0) or 0.0)
+    return f"cup+ge{ge:g}" if cfg["algo"] == "cup" and ge > 0 else cfg["algo"]
+
+
 def find_runs(dirs: Sequence[str | Path]) -> tuple[list[RunRecord], list[str]]:
     """Every run directory (holding config.json) under `dirs`, and notices about those left out."""
     paths: list[Path] = []
@@ -87,7 +94,7 @@ def find_runs(dirs: Sequence[str | Path]) -> tuple[list[RunRecord], list[str]]:
                 meta = json.loads((path / "experiment.json").read_text())
             except json.JSONDecodeError:
                 meta = {}
-        runs.append(RunRecord(path, cfg["task"], cfg["algo"], meta.get("variant") or cfg["algo"],
+        runs.append(RunRecord(path, cfg["task"], cfg["algo"], meta.get("variant") or default_label(cfg),
                               meta.get("experiment"), int(cfg.get("seed", 0)), rows))
     # The same (task, label, seed) from two experiments are different runs: tell them apart.
     seen: dict[tuple[str, str, int], set] = defaultdict(set)

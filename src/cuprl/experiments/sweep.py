@@ -20,6 +20,7 @@ import json
 import multiprocessing as mp
 import os
 import queue as queue_module
+import signal
 import time
 import traceback
 from collections import deque
@@ -434,7 +435,7 @@ def run_sweep(
             todo.append(key)
         summary.runs[key] = rec
     meta = {"experiment": runs[0].experiment, "backend": backend, "address": address, "started": _now(),
-            "total": len(runs)}
+            "total": len(runs), "driver_pid": os.getpid()}
 
     def write_status() -> None:
         from cuprl.policies.export import atomic_write_json
@@ -468,6 +469,7 @@ def run_sweep(
     todo_steps = {key: specs[key].config.steps for key in todo}
     bars: dict[str, Any] = {}
     last_write = time.monotonic()
+    previous_term = _term_as_interrupt()
     try:
         with bar:
             overall = bar.add_task("[bold]runs finished", total=len(runs), info="")
@@ -526,6 +528,9 @@ def run_sweep(
         write_status()
         be.close()
         raise
+    finally:
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
     be.close()
     write_status()
     console.print(f"sweep {runs[0].experiment}: {summary.count('done')} trained, {summary.count('skipped')} already "
@@ -542,6 +547,43 @@ def _eta(summary: SweepSummary, todo_steps: dict[str, int], t_start: float) -> s
     rate = done / max(time.monotonic() - t_start, 1e-9)
     eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
     return f"env steps {done}/{total}, {rate:.0f} steps/s, {eta}"
+
+
+def _term_as_interrupt():
+    """SIGTERM (a scheduler's or `kill`'s stop) ends the sweep as Ctrl-C does: running runs are recorded as
+    interrupted, not left "running". Returns the previous handler (None off the main thread)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, stop)
+
+
+def stale_status(root: Path) -> str | None:
+    """A notice when OUT/<experiment>/sweep_status.json lists runs as running or queued but the driver that
+    wrote it is gone (killed with SIGKILL, or the machine restarted): those runs are interrupted."""
+    path = Path(root) / STATUS_FILE
+    try:
+        status = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    active = [k for k, r in status.get("runs", {}).items() if r.get("status") in ("running", "queued")]
+    pid = status.get("driver_pid")
+    if not active or not isinstance(pid, int):
+        return None
+    try:
+        os.kill(pid, 0)
+        return None  # still running
+    except ProcessLookupError:
+        pass
+    except PermissionError:
+        return None
+    return (f"{path}: its driver (pid {pid}) is not running, so the {len(active)} run(s) it lists as running "
+            f"were interrupted (last update {status.get('updated')}); rerunning the sweep resumes them")
 
 
 def plan(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, str]]:

@@ -1,0 +1,112 @@
+"""GPU readiness: SAC's and CUP's update at the paper preset (3x400, batch 1280, 3 sources) in three modes,
+eager, torch.compile, and torch.compile(mode="reduce-overhead") (CUDA graphs), timed side by side,
+alternating modes round by round. Writes a JSON and a markdown table. Meant for a CUDA machine; on a
+CPU it runs too (eager vs inductor) as a smoke test, with --device cpu.
+
+    python benchmarks/gpu_speed.py --device cuda --out benchmarks/results/gpu_speed
+
+Each timing is the update alone on a fixed replay batch (collection and evaluation excluded): the part a
+GPU changes. A mode that fails to compile is recorded with its error, not hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from cuprl.config import CUPConfig, SACConfig, preset
+from cuprl.learners.cup import CUPLearner
+from cuprl.learners.sac import SACLearner
+from cuprl.sources.base import RandomSource
+
+OBS, ACT, SOURCES = 39, 4, 3
+
+
+def make(algo: str, device: str) -> tuple[object, dict[str, torch.Tensor]]:
+    sac_cfg: SACConfig = preset("paper", algo).sac
+    if algo == "sac":
+        learner = SACLearner(OBS, ACT, sac_cfg, device)
+    else:
+        sources = [RandomSource(OBS, ACT, seed=i) for i in range(SOURCES)]
+        learner = CUPLearner(OBS, ACT, sac_cfg, CUPConfig(kl_start=0), sources, device)
+    b = sac_cfg.batch_size
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs": torch.randn(b, OBS, generator=g), "action": torch.rand(b, ACT, generator=g) * 2 - 1,
+             "reward": torch.randn(b, generator=g), "next_obs": torch.randn(b, OBS, generator=g),
+             "terminated": torch.zeros(b)}
+    batch = {k: v.to(device) for k, v in batch.items()}
+    batch.update(learner.source_outputs(batch["obs"]))
+    return learner, batch
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--out", default="benchmarks/results/gpu_speed")
+    p.add_argument("--updates", type=int, default=200, help="timed updates per mode per round")
+    p.add_argument("--rounds", type=int, default=3)
+    args = p.parse_args()
+    modes = {"eager": None, "compile": "default", "compile+cudagraphs": "reduce-overhead"}
+    if not args.device.startswith("cuda"):
+        modes.pop("compile+cudagraphs")
+    rows = []
+    for algo in ("sac", "cup"):
+        runners, errors = {}, {}
+        for mode, how in modes.items():
+            learner, batch = make(algo, args.device)
+            step = learner.update if how is None else torch.compile(learner.update, mode=how)
+            try:
+                t0 = time.perf_counter()
+                for _ in range(3):  # warm-up (and compilation)
+                    step(batch)
+                sync(args.device)
+                runners[mode] = (step, batch, time.perf_counter() - t0)
+            except Exception as e:  # noqa: BLE001 - recorded, the other modes still run
+                errors[mode] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+        seconds = dict.fromkeys(runners, 0.0)
+        for _ in range(args.rounds):  # alternating, so drifts in clock or load hit every mode alike
+            for mode, (step, batch, _) in runners.items():
+                sync(args.device)
+                t0 = time.perf_counter()
+                for _ in range(args.updates):
+                    step(batch)
+                sync(args.device)
+                seconds[mode] += time.perf_counter() - t0
+        n = args.updates * args.rounds
+        for mode in modes:
+            row = {"algo": algo, "mode": mode, "device": args.device}
+            if mode in runners:
+                row.update(updates_per_s=n / seconds[mode], warmup_s=runners[mode][2],
+                           speedup_vs_eager=seconds["eager"] / seconds[mode] if "eager" in seconds else None)
+            else:
+                row["error"] = errors[mode]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gpu_speed.json").write_text(json.dumps({"argv": sys.argv, "device_name": name, "torch": torch.__version__,
+                                                    "rows": rows}, indent=2) + "\n")
+    lines = [f"# Update speed at the paper preset on {name}", "", "| algo | mode | updates/s | vs eager | warm-up s |",
+             "|---|---|---:|---:|---:|"]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['algo']} | {r['mode']} | failed: {r['error']} | | |")
+        else:
+            lines.append(f"| {r['algo']} | {r['mode']} | {r['updates_per_s']:.1f} | {r['speedup_vs_eager']:.2f}x | "
+                         f"{r['warmup_s']:.1f} |")
+    (out / "gpu_speed.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
