@@ -302,3 +302,19 @@ def test_report_labels_a_guided_cup_run_apart_from_paper_cup():
     assert default_label({"algo": "cup", "cup": {"guided_exploration": 0.5}}) == "cup+ge0.5"
     assert default_label({"algo": "cup", "cup": {"guided_exploration": 0.0}}) == "cup"
     assert default_label({"algo": "sac"}) == "sac"
+
+
+def test_sweep_eta_uses_the_last_interval_and_waits_out_the_random_phase(tmp_path):
+    from cuprl.experiments.sweep import SweepSummary, _eta
+
+    runs = toy_grid("push-on-push", tmp_path, seeds=1)
+    specs = {r.key: r for r in runs}
+    summary = SweepSummary(tmp_path / "s.json", {k: {"status": "running", "step": 0} for k in specs})
+    steps = {k: s.config.steps for k, s in specs.items()}
+    state = {"done": 0.0, "time": 0.0}
+    assert "random-action phase" in _eta(summary, specs, steps, state)
+    for k, s in specs.items():
+        summary.runs[k]["step"] = s.config.random_steps + 10
+    state["time"] -= 1e9  # pretend the interval was long: the rate is tiny, the ETA large but given
+    line = _eta(summary, specs, steps, state)
+    assert "ETA" in line and "random-action" not in line

@@ -465,8 +465,9 @@ def run_sweep(
     live = show_progress and console.is_terminal
     bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, disable=not live)
-    last_line = t_start = time.monotonic()
+    last_line = time.monotonic()
     todo_steps = {key: specs[key].config.steps for key in todo}
+    eta_state = {"done": 0.0, "time": last_line}
     bars: dict[str, Any] = {}
     last_write = time.monotonic()
     previous_term = _term_as_interrupt()
@@ -514,7 +515,7 @@ def run_sweep(
                           f"pending {summary.count('pending') + summary.count('queued')}")
                 bar.update(overall, completed=finals, info=counts)
                 if show_progress and not live and time.monotonic() - last_line > 60.0:  # logs: a heartbeat
-                    console.print(f"runs of {len(runs)}: {counts}  {_eta(summary, todo_steps, t_start)}",
+                    console.print(f"runs of {len(runs)}: {counts}  {_eta(summary, specs, todo_steps, eta_state)}",
                                   highlight=False)
                     last_line = time.monotonic()
                 if changed or time.monotonic() - last_write > 5.0:
@@ -538,14 +539,28 @@ def run_sweep(
     return summary
 
 
-def _eta(summary: SweepSummary, todo_steps: dict[str, int], t_start: float) -> str:
-    """'env steps A/B, R steps/s, ETA M min' over the runs this sweep trains, from their reported steps
-    (a resumed run counts its earlier steps as done now, so its first minutes overstate the rate)."""
+def _eta(summary: SweepSummary, specs: dict[str, RunSpec], todo_steps: dict[str, int],
+         last: dict[str, float]) -> str:
+    """'env steps A/B, R steps/s, ETA M min' over the runs this sweep trains, from their reported steps.
+
+    The rate is the last heartbeat interval's, not the average since the start: the uniform-random phase
+    runs many times faster than learning, so while a run is still in it no ETA is given.
+    """
     total = sum(todo_steps.values())
-    done = sum(steps if summary.runs[key]["status"] in FINAL_STATES else int(summary.runs[key].get("step") or 0)
-               for key, steps in todo_steps.items())
-    rate = done / max(time.monotonic() - t_start, 1e-9)
-    eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
+    done = 0
+    warming = False
+    for key, steps in todo_steps.items():
+        rec = summary.runs[key]
+        step = steps if rec["status"] in FINAL_STATES else int(rec.get("step") or 0)
+        warming |= rec["status"] == "running" and step < specs[key].config.random_steps
+        done += step
+    now = time.monotonic()
+    rate = (done - last.get("done", 0.0)) / max(now - last.get("time", now - 1.0), 1e-9)
+    last.update(done=done, time=now)
+    if warming:
+        eta = "ETA once the random-action phase ends"
+    else:
+        eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
     return f"env steps {done}/{total}, {rate:.0f} steps/s, {eta}"
 
 
