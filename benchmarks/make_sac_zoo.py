@@ -118,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=float, default=None, help="soft limit L of the pre-tanh mean (default 2)")
     p.add_argument("--log-std", type=float, default=None, help="use this log-std instead of calibrating it")
     p.add_argument("--target-log-pi", type=float, default=None, help="default +|A|")
+    p.add_argument("--epochs", type=int, default=None, help="epochs of the mean fit (default 30)")
+    p.add_argument("--lr", type=float, default=None, help="Adam lr of the mean fit (default 3e-4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=SAC_ZOO_DIR)
     p.add_argument("--report", action="store_true", help="build nothing, only rewrite the results")
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         for task in args.tasks:
             knobs = {"limit": 2.0, **TASK_OVERRIDES.get(task, {})}
-            for name in ("limit", "log_std", "target_log_pi"):
+            for name in ("limit", "log_std", "target_log_pi", "epochs", "lr"):
                 if getattr(args, name) is not None:
                     knobs[name] = getattr(args, name)
             cmd = ["python", "benchmarks/make_sac_zoo.py", "--tasks", task, "--seed", str(args.seed)]

@@ -6,7 +6,9 @@ pre-tanh means that are not saturated. The DAgger clones of `zoo:TASK` (`cuprl.s
 near-deterministic (std floor 0.1) with pre-tanh means up to |33|, so their exact tanh-Gaussian
 log pi is 5-11 nats on their own states and CUP's score Q - alpha * log pi (Eq. 7) ranks them
 below the wide target policy for a reason the paper's sources never had. A `zoo-sac:TASK` policy
-keeps the clone's behaviour but gives it a converged SAC policy's shape.
+keeps the clone's behaviour but gives it a converged SAC policy's shape. `zoo:TASK` stays the
+clone, byte for byte (earlier runs reproduce); `zoo-sac:TASK` (files in zoo/sac/) is the choice for
+sources like the paper's.
 
 How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clone of the same task:
 
