@@ -50,7 +50,7 @@ def _batch(learner, b=16, seed=0):
     batch = {"obs": obs, "action": torch.rand(b, 2, generator=g) * 2 - 1, "reward": torch.randn(b, generator=g),
              "next_obs": next_obs, "terminated": torch.zeros(b)}
     batch.update(learner.source_outputs(obs))
-    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, torch.zeros(b, dtype=torch.bool)))
+    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, torch.zeros(b, dtype=torch.bool), True))
     return batch
 
 

@@ -229,12 +229,12 @@ def test_spec_help_copy_matches():
 def test_full_disk_is_one_line(tmp_path, capsys, monkeypatch):
     import errno
 
-    import cuprl.training.loop as loop
+    import cuprl.training.skeleton as skeleton
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "checkpoints"))
 
-    monkeypatch.setattr(loop, "save_checkpoint", full)
+    monkeypatch.setattr(skeleton, "save_checkpoint", full)
     refused(["train", *TINY, "--run-dir", str(tmp_path / "run")], capsys, "No space left on device",
             "resume with --resume")
 

@@ -11,7 +11,7 @@ hyper-parameter settings for CUP"; used for CUP and SAC alike):
 
 and Appendix "Additional Implementation Details": "we use the max value of the two target Q
 functions", "sampling a few actions (e.g., 3 actions) from each action probability distribution".
-From the authors' code (docs FACTS §1): tau 0.005, initial temperature 1.0, target entropy -|A|,
+From the authors' code (docs/design.md): tau 0.005, initial temperature 1.0, target entropy -|A|,
 log-std bounds [-20, 2], replay capacity 1e6, 10 deterministic evaluation episodes.
 Not in the paper: the clamp of sources' pre-tanh means at +-3 (cuprl's, docs/design.md).
 """

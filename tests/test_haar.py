@@ -213,8 +213,8 @@ def test_state_dict_restores_generator_and_windows():
         out = []
         for i in range(n):
             o = obs + i
-            lr.behaviour_action(o, torch.zeros(3, 2), lr.source_outputs(o))
-            out.append(lr.observe_step(o, torch.zeros(3, 2), o + 1, o + 1, done))
+            lr.behaviour_action(o, lr.source_outputs(o), np.random.default_rng(0))
+            out.append(lr.observe_step(o, torch.zeros(3, 2), o + 1, o + 1, done, True))
         return out
 
     run(learner, 3)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from doubles import LinearSource
@@ -59,15 +60,15 @@ def _batch(learner, seed: int = 0) -> dict[str, torch.Tensor]:
     executed action, and what observe_step stores (so the collection hooks run too)."""
     g = torch.Generator().manual_seed(seed)
     obs, next_obs = torch.randn(B, OBS_DIM, generator=g), torch.randn(B, OBS_DIM, generator=g)
-    action = torch.rand(B, ACT_DIM, generator=g) * 2 - 1
+    torch.rand(B, ACT_DIM, generator=g)  # drawn as before (keeps the other values); the learner picks the action
     done = torch.zeros(B, dtype=torch.bool)
     done[-1] = True
     batch = {"obs": obs, "next_obs": next_obs, "reward": torch.randn(B, generator=g),
              "terminated": done.float()}
     extras = learner.source_outputs(obs)
     batch.update(extras)
-    batch["action"] = learner.behaviour_action(obs, action, extras)
-    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, done))
+    batch["action"] = learner.behaviour_action(obs, extras, np.random.default_rng(seed))
+    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, done, True))
     return batch
 
 
@@ -164,14 +165,14 @@ def test_state_dict_round_trip_resumes_exactly(algo):
     # collection state (PTF/HAAR active options, their generators) resumes too
     g = torch.Generator().manual_seed(3)
     obs, next_obs = torch.randn(B, OBS_DIM, generator=g), torch.randn(B, OBS_DIM, generator=g)
-    action, done = torch.rand(B, ACT_DIM, generator=g) * 2 - 1, torch.zeros(B, dtype=torch.bool)
+    done = torch.zeros(B, dtype=torch.bool)
     steps = []
     for learner in (a, b):
         torch.manual_seed(11)
         extras = learner.source_outputs(obs)
-        executed = learner.behaviour_action(obs, action, extras)
+        executed = learner.behaviour_action(obs, extras, np.random.default_rng(5))
         steps.append({**extras, "executed": executed,
-                      **learner.observe_step(obs, executed, next_obs, next_obs, done),
+                      **learner.observe_step(obs, executed, next_obs, next_obs, done, True),
                       "act": learner.act(obs)})
     _assert_same(steps[0], steps[1], f"{algo} collection step")
 
@@ -235,7 +236,7 @@ def test_whole_update_gives_no_gradient_to_targets_or_sources(algo):
 
 @pytest.mark.parametrize("algo", SAC_FAMILY)
 def test_target_entropy_is_minus_action_dim_and_alpha_falls_above_it(algo):
-    """SAC's default target entropy is -|A| (FACTS §1; Haarnoja et al.). A near-uniform tanh-Gaussian
+    """SAC's default target entropy is -|A| (the authors' code; Haarnoja et al.). A near-uniform tanh-Gaussian
     (pre-tanh N(0, 1) per dimension, entropy about 1.1 nats in 2 dims) is above -2 but below +2: the
     temperature step must lower alpha (it would raise it for a target of +|A|)."""
     learner = _build(algo)

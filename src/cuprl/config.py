@@ -1,7 +1,7 @@
 """Every hyper-parameter of a run, as dataclasses that tyro turns into CLI options.
 
 Two presets fill the defaults; any field can still be overridden on the command line:
-- `paper`: the paper's Table (Appendix "Hyper-Parameter Details") and the authors' code (FACTS §1).
+- `paper`: the paper's Table (Appendix "Hyper-Parameter Details") and the authors' code (docs/design.md).
 - `cpu`: a smaller setting chosen by measurement to learn fastest per wall-clock second on a
   2-core CPU (benchmarks/results/cpu_preset.md).
 """
@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
+
+from cuprl.registry import AlgoName
 
 
 @dataclass
@@ -185,8 +187,8 @@ class TrainConfig:
 
     task: str = "push-wall-v3"
     """Meta-World v3 task name (push-wall-v3) or any Gymnasium id with a Box action space"""
-    algo: Literal["sac", "cup", "multipolar", "ptf", "haar", "mamba"] = "sac"
-    """sac; cup; or the baselines multipolar, ptf, haar, mamba (docs/baselines.md); all but sac need --sources"""
+    algo: AlgoName = "sac"
+    """sac; cup; or the baselines multipolar, ptf, haar, mamba (cuprl.registry); all but sac need --sources"""
     preset: Literal["cpu", "paper"] = "cpu"
     """defaults to start from: cpu (2-core machines, docs) or paper (the paper's table; GPUs)"""
     steps: int = 200_000

@@ -13,6 +13,7 @@ import math
 from typing import Any
 
 from cuprl.errors import CuprlError
+from cuprl.registry import method
 
 MAX_SEED = 2**63 - 1
 MAX_NETWORK_PARAMS = 500_000_000
@@ -139,7 +140,7 @@ def validate_train_config(cfg: Any) -> None:
     if sac.target_entropy is not None:
         check_finite("sac.target_entropy", sac.target_entropy)
     check_log_std_bounds("sac.", sac.log_std_min, sac.log_std_max)
-    if cfg.algo != "mamba" and cfg.buffer_size < sac.batch_size:
+    if not method(cfg.algo).on_policy and cfg.buffer_size < sac.batch_size:
         raise CuprlError(
             f"--buffer-size ({cfg.buffer_size}) must be at least --sac.batch-size ({sac.batch_size}); "
             "a smaller buffer never holds a batch, so no update would run"
@@ -180,12 +181,12 @@ def validate_train_config(cfg: Any) -> None:
 def config_warnings(cfg: Any) -> list[str]:
     """Settings that run but probably do not do what was meant."""
     out = []
-    if cfg.algo != "mamba" and cfg.steps <= cfg.random_steps:
+    if not method(cfg.algo).on_policy and cfg.steps <= cfg.random_steps:
         out.append(
             f"--steps {cfg.steps} is not beyond --random-steps {cfg.random_steps}: every step acts uniformly at "
             "random and the policy never trains (raise --steps or lower --random-steps)"
         )
-    elif cfg.algo != "mamba" and cfg.updates_per_iteration == 0:
+    elif not method(cfg.algo).on_policy and cfg.updates_per_iteration == 0:
         out.append("--updates-per-iteration 0: the networks are never updated")
     if cfg.eval_every > cfg.steps:
         out.append(f"--eval-every {cfg.eval_every} exceeds --steps {cfg.steps}: only the final evaluation runs")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cuprl.registry import METHODS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -47,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2), and each method's
 # time per env step relative to SAC: docs/experiments.md "Cost per run"
 SAC_STEPS_PER_S = {("cpu", "fp32"): 61.0, ("paper", "fp32"): 21.0, ("paper", "bf16"): 34.0, ("cpu", "bf16"): 61.0}
-COST_VS_SAC = {"sac": 1.0, "cup": 2.1, "multipolar": 1.01, "ptf": 1.11, "haar": 1.66, "mamba": 0.35}
+COST_VS_SAC = {m.name: m.cost_vs_sac for m in METHODS.values()}
 
 
 def estimate_line(planned, workers: int | None) -> str:

@@ -98,8 +98,7 @@ def resumed_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
     """On --resume, the saved config with every option given explicitly now applied on top."""
     from pathlib import Path
 
-    from cuprl.training.loop import default_run_dir
-    from cuprl.training.rundir import read_config
+    from cuprl.training.rundir import default_run_dir, read_config
 
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
     if not (run_dir / "config.json").is_file():

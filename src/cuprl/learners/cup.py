@@ -11,7 +11,7 @@ Deviations from the paper / the authors' code (each a CUPConfig field; see docs/
   reproduces our reading of it, for comparing with their curves.
 - `kl_start` counts env transitions (paper table 500k; the authors' code starts at 150k).
 - `guided_exploration` > 0 acts with the guidance policy's sample during collection (QMP/IOB idea,
-  not in the paper; off by default).
+  not in the paper; off by default): `CUPLearner.behaviour_action`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from functools import partial
 
+import numpy as np
 import torch
 
-from cuprl.config import CUPConfig, SACConfig
+from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.learners.sac import SACLearner
 from cuprl.policies.networks import LOG_SQRT_2PI, tanh_log_det
 from cuprl.sources.base import SourcePolicy
@@ -209,8 +210,30 @@ class CUPLearner(SACLearner):
         return (g["weight"] * kl).mean(), info
 
     @torch.no_grad()
+    def behaviour_action(
+        self, obs: torch.Tensor, extras: dict[str, torch.Tensor], rng: np.random.Generator
+    ) -> torch.Tensor:
+        """Guided exploration (`cup.guided_exploration` = P > 0, not in the paper): each env copy acts
+        with a sample of the guidance policy with probability P (one uniform of `rng` per copy, drawn
+        after the policy's sample), else with the policy's sample."""
+        action = self.act(obs)
+        p = self.cup.guided_exploration
+        if p <= 0:
+            return action
+        guided = torch.as_tensor(rng.random(obs.shape[0]) < p, device=self.device)
+        if not guided.any():
+            return action
+        g = self.guided_action(obs, extras["source_mean"], extras["source_log_std"])
+        return torch.where(guided[:, None], g, action)
+
+    @torch.no_grad()
     def guided_action(self, obs: torch.Tensor, source_mean: torch.Tensor, source_log_std: torch.Tensor) -> torch.Tensor:
         """A sample of the guidance policy at `obs` (for guided exploration)."""
         mean, log_std = self.actor(obs)
         g = self.guidance(obs, source_mean, source_log_std, mean, log_std)
         return torch.tanh(g["mean"] + g["log_std"].exp() * torch.randn_like(g["mean"]))
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> CUPLearner:
+    """The registry's factory (cuprl.registry)."""
+    return CUPLearner(obs_dim, act_dim, cfg.sac, cfg.cup, sources, cfg.device)

@@ -1,75 +1,9 @@
-"""HAAR (off-policy: discrete-SAC high level, SAC low level), after Li, Wang, Hsu & Bagnell (NeurIPS 2019),
-"Hierarchical Reinforcement Learning with Advantage-Based Auxiliary Rewards".
+"""HAAR (Li, Wang, Hsu, Bagnell, NeurIPS 2019), off-policy: a discrete-SAC high level picks, every k
+steps, one of the n sources or the trainable SAC low level (the actor), which learns from the
+advantage-based auxiliary reward r_aux = A_h(s_start, o) / k.
 
-Published method (paper Sec. 3-4, Alg. 1; official code rllab / TRPO). A high-level policy pi_h picks a skill
-(option) o every k steps; the skill acts for those k steps. With the window starting at s_t:
-
-    high level   trained on the summed env reward of each window, R_t = sum_{i<k} gamma^i r_{t+i}
-                 (an SMDP over window starts s_t, s_{t+k}, ...)
-    advantage    A_h(s_t, o_t) = R_t + gamma^k V_h(s_{t+k}) - V_h(s_t)
-    low level    every step of the window gets the auxiliary reward r_aux = A_h(s_t, o_t) / k,
-                 and the skills are trained on r_aux alone (env reward not added)
-
-As in the CUP paper's comparison (its Appendix "Additional Implementation Details"), the skills are the n
-fixed sources plus ONE trainable low-level policy: option o in {0..n-1} runs source o, option n runs the SAC
-actor, which is the only trained skill.
-
-Here (the off-policy adaptation, names and equations of this module):
-
-    high level   two-headed Q_h(s, .) over the n+1 options, policy pi_h(.|s) = softmax(Q_h(s, .) / alpha_h)
-                 (discrete soft Q-learning / discrete SAC with a Boltzmann policy), target network Qbar_h,
-                 clipped double-Q (min over the two heads). Per transition (s, o, r, s', window_end):
-                 y = r + gamma (1 - terminated) [(1 - window_end) Qbar_h(s', o) + window_end Vbar_h(s')]
-                 Vbar_h(s') = sum_o pibar(o|s') (Qbar_h(s', o) - alpha_h log pibar(o|s')),
-                 pibar = softmax(Qbar_h(s', .) / alpha_h) (= alpha_h logsumexp(Qbar_h / alpha_h))
-    temperature  L(alpha_h) = E_s sum_o pi_h(o|s) [-alpha_h (log pi_h(o|s) + H_target)],
-                 H_target = high_target_entropy_ratio * log(n + 1)
-    aux reward   r_aux = (Qbar_h(s_start, o) - sum_o' pibar(o'|s_start) Qbar_h(s_start, o')) / k, computed at
-                 update time at the stored window-start state s_start of each transition
-    low level    SAC's losses (critic, actor, temperature; cuprl.learners.sac) with the reward replaced by
-                 r_aux (+ env_reward_weight * r, 0 by default)
-
-Deviations from the paper and the official code, and why (also docs/baselines.md):
-
-1. Off-policy, from one replay buffer, instead of TRPO on fresh rollouts (the other baselines and CUP all run on
-   SAC; FACTS allows this adaptation if named so). The high level is a discrete-SAC-style Boltzmann policy
-   over Q_h instead of a TRPO categorical policy.
-2. The high-level target is the ONE-STEP (intra-option) form of the k-step SMDP target: within a window the
-   target continues with Qbar_h(s', o) (the option keeps running), at the window's end it switches to
-   Vbar_h(s') (a new option is drawn). Unrolled over a window this is the k-step target
-   sum_{i<k} gamma^i r_{t+i} + gamma^k Vbar_h(s_{t+k}) whenever the option really runs for the whole window,
-   but it learns from every transition (and so also values the option at mid-window states).
-3. A_h is estimated from the learned Q: A = Qbar_h(s_start, o) - E_{o'~pibar} Qbar_h(s_start, o'), instead
-   of HAAR's Monte-Carlo window return plus a bootstrapped V_h (their GAE-style estimate on fresh rollouts).
-   The replay buffer holds old windows whose returns are not those of the current skills; the Q estimate
-   is of the current ones. The baseline is the pi-weighted mean of Q WITHOUT the entropy bonus, so that
-   E_{o~pi}[A] = 0 as for HAAR's A_h (with the soft value, every advantage would be shifted by -alpha_h H).
-   It is recomputed at every update from the target network (not frozen when collected).
-4. Discounting: the high-level Q discounts per env step (gamma, the SAC gamma), so an option choice sees
-   gamma^k between decisions, as HAAR's A_h. The low-level critic bootstraps across window boundaries with
-   its own gamma (HAAR's skills optimise the sum of aux rewards along the whole trajectory too).
-5. Which transitions the low level learns from (`--haar.low-level-data`): `own` (default) weights the
-   low-level critic loss by [option == n], so it learns only from windows in which it acted (HAAR: each
-   skill from its own windows). The actor and its temperature are updated at every batch state (policy
-   improvement against the critic is valid at any state). `all` uses every transition, each with the
-   aux reward of the option that acted.
-6. Uniform-random warm-up (`--random-steps`, as for SAC): the trainer acts randomly and the learner is not
-   asked to act. Those transitions are stored with option n (the trainable low level: like SAC, it owns its
-   warm-up experience), so the high level learns Q_h(., n) from them and the sources' values only from
-   windows they actually ran. Windows keep their k-step rhythm through the warm-up.
-7. The high-level network size defaults to --sac.hidden, learning rates to the paper table's 3e-4; the
-   target entropy ratio is 0.5 (discrete SAC's 0.98 keeps the policy nearly uniform over few options) and
-   alpha_h is learned (`--haar.high-learn-temperature false` keeps it fixed). HAAR's skill-length
-   annealing and its own low-level skill pre-training are not used (the sources play the pre-trained skills).
-8. Options are drawn at episode start and every k steps (k = `--haar.option-every`, default 10; the HAAR
-   paper uses 10-25 for its locomotion tasks, 10 divides Meta-World's 500-step episodes); an option also ends
-   at truncation (the next episode starts a new window). Truncation bootstraps (only `terminated` cuts).
-9. Option draws use their own seeded generator, saved in checkpoints with the active options, countdowns and
-   window-start observations, so a resumed run is identical to an uninterrupted one. Source actions are
-   sampled from each source's tanh-Gaussian with the global torch generator (as the actor's samples).
-10. Evaluation runs the hierarchy (greedy option every k steps and at episode starts, deterministic actor /
-   source means), through `eval_policy`. The exported policy.safetensors is the trainable low level alone
-   (a plain cuprl actor); its card says so, and its "eval" numbers are the hierarchy's.
+Equations and every deviation from the paper and the official code (deviation numbers below refer to
+it): docs/baselines.md, "HAAR".
 """
 
 from __future__ import annotations
@@ -81,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cuprl.config import HAARConfig, SACConfig
+from cuprl.config import HAARConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.sac import SACLearner, soft_bellman_target
@@ -188,7 +122,6 @@ class HAARLearner(SACLearner):
         self.options: torch.Tensor | None = None
         self.countdown: torch.Tensor | None = None
         self.window_obs: torch.Tensor | None = None
-        self._acted = False  # set by behaviour_action, read by observe_step of the same env step
         self.option_rng = torch.Generator()
         self.option_rng.manual_seed(derive_seed(seed, HAAR_TAG))
 
@@ -226,12 +159,10 @@ class HAARLearner(SACLearner):
             self.window_obs = obs.detach().clone()
 
     @torch.no_grad()
-    def behaviour_action(
-        self, obs: torch.Tensor, action: torch.Tensor, extras: dict[str, torch.Tensor]
-    ) -> torch.Tensor:
+    def behaviour_action(self, obs, extras, rng) -> torch.Tensor:
         """The action executed: a sample of the active source where a source option runs, else the actor's."""
+        action = self.act(obs)
         self._ensure_windows(obs)
-        self._acted = True
         mean, log_std = extras["source_mean"], extras["source_log_std"]
         rows = torch.arange(obs.shape[0], device=mean.device)
         idx = self.options.clamp(max=self.low_option - 1)
@@ -247,12 +178,13 @@ class HAARLearner(SACLearner):
         next_obs: torch.Tensor,
         new_obs: torch.Tensor,
         done: torch.Tensor,
+        policy_acted: bool,
     ) -> dict[str, torch.Tensor]:
         """Store (active option, window ends after this step, window-start obs); start new windows (a fresh
-        option drawn at new_obs) where k steps have run or the episode ended."""
+        option drawn at new_obs) where k steps have run or the episode ended. Warm-up steps
+        (`policy_acted` False) are stored as the low level's (docs/baselines.md, HAAR deviation 5)."""
         self._ensure_windows(obs)
-        acted, self._acted = self._acted, False
-        active = self.options if acted else torch.full_like(self.options, self.low_option)  # warm-up: dev. 6
+        active = self.options if policy_acted else torch.full_like(self.options, self.low_option)
         start = self.window_obs
         countdown = self.countdown - 1
         end = (countdown <= 0) | done.to(countdown.device).bool()
@@ -414,6 +346,11 @@ class HierarchicalPolicy:
     def observe_done(self, done: np.ndarray) -> None:
         if self.countdown is not None:
             self.countdown[torch.as_tensor(done, device=self.countdown.device).bool()] = 0
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> HAARLearner:
+    """The registry's factory (cuprl.registry)."""
+    return HAARLearner(obs_dim, act_dim, cfg.sac, cfg.haar, sources, cfg.device, seed=cfg.seed)
 
 
 def _validate(cfg: HAARConfig) -> None:

@@ -1,48 +1,6 @@
-"""MAMBA (Cheng, Kolobov, Agarwal, NeurIPS 2020, "Policy Improvement via Imitation of Multiple Oracles";
-code microsoft/MAMBA, `rl/algorithms/mamba.py`), the pieces: value functions of the sources, the
-max-baseline advantage, and the learner's PPO-clip loss. The on-policy loop that collects roll-in /
-roll-out episodes and calls these is `cuprl.training.onpolicy`.
-
-Published (paper Sec. 4, Algorithm 1; code `Mamba`, `ExpertsAgent`, `ValueBasedAE`):
-
-    (1) f(s)     = max_k V_k(s)                       V_k: value of source k on the target task
-    (2) delta_t  = r_t + gamma * f(s_{t+1}) - f(s_t)   f(s_{t+1}) := 0 where the episode terminated
-    (3) A_t      = sum_{i>=0} (gamma * lambda)^i delta_{t+i}       lambda = 0.9 (the GAE form)
-    (4) g        = E[ grad log pi(a_t|s_t) A_t ]       over the learner's own steps
-    (5) V_k      <- regression on Monte Carlo returns of roll-outs of source k (code: pe_lambd = 1),
-                    bootstrapped with V_k where a roll-out is cut without terminating
-    Data: episodes alternate (balanced by env steps, code `ro_by_n_samples`) between learner-only
-    episodes, whose steps give (4), and mixed episodes: roll in the learner for t_e steps, pick a
-    source k uniformly, roll it out to the episode's end; the roll-out part trains V_k (5) only.
-
-Equation (3) is a finite sum: it stops where the learner's data stops (episode end, switch point or
-batch boundary) with the last delta bootstrapped from f(s_{t+1}), and f(s_{t+1}) = 0 only on true
-termination; a time-limit truncation bootstraps (`max_baseline_advantage`).
-
-Deviations from the paper and the authors' code, and why:
- 1. Learner update: PPO-clip (Schulman et al. 2017; `ppo_clip_loss`), several epochs of minibatches,
-    instead of the code's one Adam step of the vanilla gradient (4) per iteration (their default
-    optimizer; the paper also reports natural-gradient variants). One epoch over one minibatch holding
-    the whole batch is exactly (4) (the ratio is 1 and the clip inactive), so `--mamba.ppo-epochs 1
-    --mamba.minibatch <= batch` recovers it; PPO reuses each costly batch, which matters on a CPU
-    budget. Advantages are normalised per batch (`--mamba.normalize-advantage`), as PPO does.
- 2. Policy: cuprl's TanhGaussianActor (state-dependent log-std, tanh-squashed, log-prob with the tanh
-    correction), so exported policies work with `cuprl eval`; the code's Gaussian has a
-    state-independent log-std and clips actions. Its log-std bias starts at the code's init_lstd -1.
- 3. Discount: gamma 0.99 on Meta-World's 500-step episodes (the code uses gamma 1 with horizon 1000
-    and its tasks' shorter episodes); gamma 1 with no termination makes V_k depend on time left.
- 4. Switch time t_e ~ Uniform{0..H-1} as in the paper's Algorithm 1 (H = the env's episode limit);
-    the code samples a geometric t_e with the learner's mean episode length as mean. A mixed episode
-    that ends before t_e counts as a learner episode (as in the code).
- 5. Roll-in data: the learner's roll-in prefix of a mixed episode also enters (4), cut at the switch
-    with f(s_{t_e}) bootstrapped; it is on-policy data the code discards (the code keeps only
-    learner-only episodes). Roll-out steps never enter (4) and train only their own source's V_k.
- 6. No pretraining of V_k with full source episodes before training (code: 2 iterations), no input
-    whitening, no learner value function (the code's default policy_as_expert=False has none either).
- 7. V_k training: `value_updates` minibatch Adam steps per iteration on a FIFO of the source's last
-    `value_buffer_steps` roll-out states (code: supervised fits on the last 100 iterations'
-    roll-outs); targets are recomputed with the current V_k at each update where they bootstrap.
- 8. Sources act stochastically (a sample of their tanh-Gaussian), as the code's expert policies do.
+"""MAMBA (Cheng, Kolobov, Agarwal, NeurIPS 2020): the sources' value functions V_k, the max-baseline
+advantage and the learner's PPO-clip loss; the on-policy loop is `cuprl.training.onpolicy`.
+Equations and every deviation: docs/baselines.md, "MAMBA" (deviation numbers below refer to it).
 """
 
 from __future__ import annotations
@@ -53,7 +11,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from cuprl.config import MAMBAConfig
+from cuprl.config import MAMBAConfig, TrainConfig
 from cuprl.policies.networks import TanhGaussianActor, mlp, tanh_gaussian_log_prob
 from cuprl.sources.base import SourcePolicy
 
@@ -260,6 +218,11 @@ class MAMBALearner:
         for opt, s in zip(self.value_opts, state["value_opts"], strict=True):
             opt.load_state_dict(s)
         self.num_updates = int(state["num_updates"])
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> MAMBALearner:
+    """The registry's factory (cuprl.registry); the on-policy trainer calls it."""
+    return MAMBALearner(obs_dim, act_dim, cfg.mamba, sources, cfg.device)
 
 
 def nonfinite_losses(info: dict[str, float]) -> list[str]:

@@ -1,53 +1,9 @@
-"""MULTIPOLAR (Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020, published 2021) on the SAC learner.
+"""MULTIPOLAR (Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020) on the SAC learner: the actor's pre-tanh
+mean is a learned per-dimension weighting W of the K source actions plus a residual MLP; the rest is SAC.
 
-Published method (paper Sec. 3; code Mohammadamin-Barekatain/multipolar, `utils/aggregation.py` and
-`SACAggregatePolicy` in `utils/policies.py`). With K fixed source policies and a_k(s) the
-deterministic action of source k:
-
-    F_agg(s) = (1/K) * sum_k  W_k * a_k(s)        W in R^{K x A}, trainable, initialised to ones,
-                                                 state-independent, a_k(s) with gradients stopped
-    F(s)     = F_agg(s) + F_aux(s)                F_aux: the residual ("auxiliary") MLP
-    pi(.|s)  = tanh(N(F(s), sigma(s)^2))          SAC: F is the Gaussian mean, log sigma(s) its own head
-
-and the rest is plain SAC (Eq. 3 of the CUP paper: twin critics, learned temperature). Only W,
-F_aux and the log-std head are trained by the actor loss; the sources never change.
-
-Deviations from the paper and the authors' code (each deliberate; see docs/baselines.md):
-
-1. No double squashing (`MultipolarConfig.aggregation`, default "action"). The authors' SAC policy
-   aggregates source actions that are already tanh-squashed (their sources are SAC policies acting
-   deterministically, tanh(mu_k)) and uses the aggregate as the *pre-tanh* mean, so the executed
-   deterministic action is tanh(F_agg): a single source with W = 1 acts tanh(tanh(mu_k)), e.g. 0.76
-   where the source acts 1.0, and W must grow before the bounds are reachable at all. We use
-
-       pre-tanh mean = atanh(clip(F_agg, -c, c)) + F_aux,     c = action_clip = 0.999,
-
-   so with zero residual the deterministic action *is* the aggregated action, as the paper reads
-   (K = 1, W = 1 reproduces the source exactly). Why this rather than aggregating pre-tanh means:
-   W keeps the paper's meaning (a per-dimension weight on each source's *action*), and an average of
-   actions treats a saturated source as "1.0", where an average of pre-tanh means lets a saturated
-   source (pre-tanh mean 5-10) outvote a moderate one. The price: where |F_agg| >= c in a dimension,
-   W gets no gradient from that state in that dimension (like the tanh's own saturation), and just
-   inside c the atanh's slope (up to 1/(1-c^2) = 500) enlarges W's gradient there. The alternatives
-   are options: "pretanh" (F_agg over the sources' pre-tanh means; smooth, no clip) and "original"
-   (the authors' double squash, to compare with their curves).
-2. Sources are cuprl `SourcePolicy`s (pre-tanh Gaussians); a_k = tanh(mean_k), their deterministic
-   action (the same thing the authors' SAC sources return with deterministic=True).
-3. The residual / log-std network has the SAC actor's hidden sizes (`--sac.hidden`), not the authors'
-   2 x 64 (stable-baselines' default for their `SACTwoLayerMlpAggregatePolicy`), so that SAC, CUP and
-   MULTIPOLAR differ only in how the sources enter. As in their code the residual and the log-std
-   share one trunk and the residual head has the default (non-zero) initialisation.
-4. Source actions are computed once, when a transition enters the replay buffer, for s and for s'
-   (fields `source_mean`, `next_source_mean`), instead of re-running the sources on every sampled
-   batch (their TF graph calls them through py_func). Same values; scripted sources would otherwise
-   cost a Python call per row per update.
-5. SAC hyper-parameters are cuprl's presets, shared with SAC and CUP (their yml: stable-baselines SAC
-   defaults, batch 256, 1000 learning starts). Their optional state-dependent W ("SDW") and no-bias
-   variants are not implemented (the paper's main results use state-independent W with the residual).
-6. The exported policy needs its sources at act time, so it is not a plain tanh-Gaussian actor:
-   `policy.safetensors` holds W and the residual / log-std network, and `policy.json` has
-   `"kind": "multipolar"` with the aggregation and the source specs; `load_multipolar_policy` (used
-   by `cuprl eval`) rebuilds it, and `load_policy` refuses it with a clear message.
+Equations, the aggregation modes (`MultipolarConfig.aggregation`) and every deviation from the paper
+and the authors' code: docs/baselines.md, "MULTIPOLAR". The exported policy needs its sources at act
+time (`load_multipolar_policy`).
 """
 
 from __future__ import annotations
@@ -58,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from cuprl.config import MultipolarConfig, SACConfig
+from cuprl.config import MultipolarConfig, SACConfig, TrainConfig
 from cuprl.errors import CuprlError
 from cuprl.learners.sac import SACLearner
 from cuprl.policies.export import policy_paths, read_card, read_verified_tensors
@@ -188,7 +144,6 @@ class MultipolarLearner(SACLearner):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac_cfg.actor_lr)
         # Specs let `cuprl eval` rebuild the sources; they are only known when the sources came from them.
         self.source_specs = list(source_specs) if len(source_specs) == len(self.sources) else None
-        self._cached: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # Source actions enter the buffer with each transition, at s and at s'.
     def extra_fields(self) -> dict[str, tuple[int, ...]]:
@@ -197,9 +152,7 @@ class MultipolarLearner(SACLearner):
 
     @torch.no_grad()
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        means = source_means(self.sources, obs)
-        self._cached = (obs, means)  # `act` on this same tensor reuses them (the trainer calls both)
-        return {"source_mean": means}
+        return {"source_mean": source_means(self.sources, obs)}
 
     @torch.no_grad()
     def observe_step(
@@ -209,30 +162,33 @@ class MultipolarLearner(SACLearner):
         next_obs: torch.Tensor,
         new_obs: torch.Tensor,
         done: torch.Tensor,
+        policy_acted: bool,
     ) -> dict[str, torch.Tensor]:
         """The sources' actions at s' too: the critic's target samples the policy there."""
         return {"next_source_mean": source_means(self.sources, next_obs)}
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
-        cached = self._cached[1] if self._cached is not None and self._cached[0] is obs else None
-        return self.actor.act(obs, deterministic, source_mean=cached)
+    def act(
+        self, obs: torch.Tensor, deterministic: bool = False, source_mean: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """`source_mean` (N, K, A): the sources' means at `obs` when the caller has them (None: queried)."""
+        return self.actor.act(obs, deterministic, source_mean=source_mean)
+
+    def behaviour_action(self, obs, extras, rng):
+        """The policy's sample, from this step's `source_outputs` (the sources are not queried twice)."""
+        return self.act(obs, source_mean=extras["source_mean"])
 
     # SAC's steps, with the source actions of the batch passed to the actor.
     def sample_policy(self, batch: dict[str, torch.Tensor], key: str):
         sources = batch["next_source_mean" if key == "next_obs" else "source_mean"]
         return self.actor.sample(batch[key], sources)
 
-    def actor_regularizer(self, batch, mean, log_std):
-        self._actor_mean = mean.detach()  # for the residual metric, logged after the step
-        return super().actor_regularizer(batch, mean, log_std)
-
-    def actor_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        info = super().actor_step(batch)
-        with torch.no_grad():
-            base = aggregate(batch["source_mean"], self.actor.W, self.mp.aggregation, self.mp.action_clip)
-            w = self.actor.W.detach().mean(dim=1)
-        info["multipolar/residual_abs"] = (self._actor_mean.float() - base).abs().mean()
+    @torch.no_grad()
+    def actor_info(self, batch, mean, log_std):
+        """W per source (mean over action dims) and |pre-step mean - aggregate with the updated W|."""
+        base = aggregate(batch["source_mean"], self.actor.W, self.mp.aggregation, self.mp.action_clip)
+        w = self.actor.W.detach().mean(dim=1)
+        info = {"multipolar/residual_abs": (mean - base).abs().mean()}
         info.update({f"multipolar/w/{s.name}": w[i] for i, s in enumerate(self.sources)})
         return info
 
@@ -246,6 +202,12 @@ class MultipolarLearner(SACLearner):
             "source_mean_limit": getattr(self.sources[0], "mean_limit", None),
             "note": "acts through its source policies: load with cuprl.learners.multipolar.load_multipolar_policy",
         }
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> MultipolarLearner:
+    """The registry's factory (cuprl.registry); the specs let `cuprl eval` rebuild the sources."""
+    return MultipolarLearner(obs_dim, act_dim, cfg.sac, cfg.multipolar, sources, cfg.device,
+                             source_specs=cfg.source_specs())
 
 
 # ----- loading an exported MULTIPOLAR policy ----------------------------------------------------

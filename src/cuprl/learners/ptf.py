@@ -1,62 +1,9 @@
-"""PTF, the Policy Transfer Framework (Yang, Hao, Meng et al., IJCAI 2020), adapted to the SAC learner.
+"""PTF, the Policy Transfer Framework (Yang, Hao, Meng et al., IJCAI 2020), on the SAC learner: an option
+network (Q_Omega, termination beta) picks which source the target policy imitates; the actor loss gains
+f(t) * KL(pi_o || pi) with a decaying f. The exported policy is the plain target actor.
 
-Published method (paper Sec. 3; code tianpeiyang/PTF_code, `alg/PTF_PPO.py` and `run/run_ptf_ppo.py`).
-Each of the K source policies pi_o is an option o. An option network gives Q_Omega(s, o) and a
-termination probability beta(s, o). The *target* policy pi acts in the environment; the options only
-decide which source it imitates:
-
-    option choice    epsilon-greedy over Q_Omega(s, .) at the start of an episode and whenever the
-                     active option terminates, which it does at s' with probability beta(s', o)
-    intra-option Q   U(s', o) = (1 - beta(s', o)) Qbar_Omega(s', o) + beta(s', o) max_o' Qbar_Omega(s', o')
-                     L_Omega = E[ sum_{o consistent with a} (r + gamma U(s', o) - Q_Omega(s, o))^2 ]
-                     (o is consistent with the executed a if o is active or a lies within one standard
-                     deviation of pi_o's mean in every dimension; Qbar: a target network)
-    termination      minimise E[ beta(s', o) * (Q_Omega(s', o) - max_o' Q_Omega(s', o') + xi) ]
-                     (the option-critic termination gradient; xi a margin, by default
-                     0.8 * (best - second best option value at s'))
-    target policy    L = L_RL + f(t) * L_H(pi_o || pi),  L_H = cross-entropy of the active option's
-                     source and the target policy,  f(t) = c1 * (0.5 + 0.5 * tanh(3 - c3 * t)) decaying.
-
-Here L_RL is SAC's actor loss (CUP paper Eq. 3); the critics, temperature and acting are SAC's.
-
-Deviations from the paper and the authors' code, and why (see docs/baselines.md):
-
-1. The RL learner is SAC with a replay buffer instead of PPO / A3C on fresh rollouts. The imitation
-   term is added to SAC's actor loss (`actor_regularizer`); the option network learns from the same
-   replayed batches. Each transition stores the option that was active when it was collected
-   (`option`), the off-policy counterpart of their rollout's `buffer_o`, and the actor imitates that
-   option's source there (`--ptf.imitation-option stored`). `greedy` instead imitates the option the
-   option network now prefers at that state (replayed options can be old, e.g. drawn while epsilon
-   was 1).
-2. L_H: we minimise KL(pi_o || pi) between the two *pre-tanh* Gaussians, summed over action dims.
-   It has exactly the gradient of their cross-entropy H(pi_o, pi) (the two differ by H(pi_o), which
-   does not depend on the target policy) and reads 0 when the policies agree; pre-tanh because both
-   are tanh-Gaussians here (KL is invariant under the shared tanh), where their PPO policy was a
-   plain Gaussian with a tanh-bounded mean and a softplus std.
-3. The consistency test is theirs (action within mean +- std in every dimension) in our
-   parameterisation: tanh(m - s) <= a <= tanh(m + s), i.e. atanh(a) within m +- s. The CUP
-   authors' copy (NagisaZj/PTF_code) tests `sigma - mu <= a <= sigma + mu` (mu and sigma swapped)
-   and points several options at one checkpoint; neither is copied: every option is its own
-   `SourcePolicy` and the test uses mean +- std.
-4. The option-value head is linear. Theirs ends in tanh (Q in [-1, 1]), which presumes rewards
-   normalised to that scale; the CUP authors' Meta-World command ran with `reward_normalize=False`,
-   where such a Q saturates. Raw rewards here, as for the SAC critic.
-5. Schedules count env transitions, not episodes (episode lengths differ across tasks): epsilon falls
-   linearly from `eps_start` to `eps_end` over `eps_anneal_steps` after `option_start` (theirs: the
-   greedy probability grows by 1e-2 at each episode end after `learning_step` = 10k steps, 95
-   episodes of 500 steps to reach 0.95); the imitation decay `c3` is per transition (their 5e-4 per
-   episode = 1e-6 per transition at 500 steps). Imitation is on from the first update, as theirs.
-6. The option network is updated once per SAC update on the first `option_batch_size` rows of the
-   SAC batch (a uniform sample of the buffer), termination loss first, then the Q loss, as theirs;
-   their termination step used only the current online transition, ours the same 16 replayed rows
-   with their stored options.
-7. Truncation at the time limit bootstraps (only `terminated` cuts U); their `done` also cut there.
-8. Kept from their code: ReLU6 hidden layer(s) of 20 units, N(0, 0.01) weight init, double-Q style
-   max (Qbar at the online argmax), hard target copies every 1000 updates, two Adam optimisers (Q and
-   termination losses) over the shared network with per-tensor gradient-norm clipping at 10.
-9. Option choices and termination draws use their own seeded generator, saved in checkpoints with
-   the active options, so a resumed run is identical to an uninterrupted one.
-The exported policy is the plain target actor (the options are not needed to act).
+Equations, defaults and every deviation from the paper and the authors' code (deviation numbers below
+refer to it): docs/baselines.md, "PTF".
 """
 
 from __future__ import annotations
@@ -67,7 +14,7 @@ import math
 import torch
 from torch import nn
 
-from cuprl.config import PTFConfig, SACConfig
+from cuprl.config import PTFConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.cup import gaussian_kl
@@ -248,6 +195,7 @@ class PTFLearner(SACLearner):
         next_obs: torch.Tensor,
         new_obs: torch.Tensor,
         done: torch.Tensor,
+        policy_acted: bool,
     ) -> dict[str, torch.Tensor]:
         """Store the option that was active for this transition, then terminate it at s' with probability
         beta(s', o) (or when the episode ended) and choose a new one epsilon-greedily where it did."""
@@ -371,6 +319,11 @@ class PTFLearner(SACLearner):
         self.options = options.to(self.device).long() if options.numel() else None
         self.option_rng.set_state(state["ptf_rng"])
         self.option_updates = int(state["option_updates"])
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> PTFLearner:
+    """The registry's factory (cuprl.registry)."""
+    return PTFLearner(obs_dim, act_dim, cfg.sac, cfg.ptf, sources, cfg.device, seed=cfg.seed)
 
 
 def _validate(cfg: PTFConfig) -> None:

@@ -4,7 +4,8 @@ Paper Eq. (3) (SAC's losses), with the usual practice the paper and its code fol
 the min of the two target heads in the Bellman target, learned temperature. Truncation is not
 termination: `terminated` is 1 only for true terminal states, so time-limit ends bootstrap.
 
-CUP (cuprl.learners.cup) subclasses the learner and adds one term to the actor loss.
+`SACLearner` implements every hook of `cuprl.learners.contract.OffPolicyLearner` with plain SAC's
+behaviour; CUP and the off-policy baselines subclass it and override what they change.
 """
 
 from __future__ import annotations
@@ -17,11 +18,13 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from cuprl.config import SACConfig
-from cuprl.policies.networks import QEnsemble, TanhGaussianActor
+from cuprl.config import SACConfig, TrainConfig
+from cuprl.policies.networks import QEnsemble, TanhGaussianActor, actor_policy
 
 if TYPE_CHECKING:
     import numpy as np
+
+    from cuprl.sources.base import SourcePolicy
 
 
 # ----- loss pieces (Eq. 3) ----------------------------------------------------------------------
@@ -85,7 +88,7 @@ class SACLearner:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    # -- what the trainer asks of every learner (plain SAC: nothing) -----------------------------
+    # -- the hooks of cuprl.learners.contract.OffPolicyLearner (plain SAC: nothing) --------------
     @property
     def uses_sources(self) -> bool:
         """True for learners that reuse source policies (CUP, MULTIPOLAR, PTF): those keep a non-empty
@@ -108,28 +111,20 @@ class SACLearner:
         next_obs: torch.Tensor,
         new_obs: torch.Tensor,
         done: torch.Tensor,
+        policy_acted: bool,
     ) -> dict[str, torch.Tensor]:
-        """Called once per env step of all copies, after the step and before the transition is stored.
-
-        `next_obs` is each transition's true successor, `new_obs` what the policy sees next (a fresh
-        reset where `done` = terminated or truncated). Returns extra fields to store with the transition
-        and may update per-env collection state (PTF's active option). SAC: nothing.
-        """
+        """After each env step, before the transition is stored: extra fields to store with it; may
+        update per-env collection state (PTF's active option). SAC: nothing."""
         return {}
 
     def behaviour_action(
-        self, obs: torch.Tensor, action: torch.Tensor, extras: dict[str, torch.Tensor]
+        self, obs: torch.Tensor, extras: dict[str, torch.Tensor], rng: np.random.Generator
     ) -> torch.Tensor:
-        """The action executed in the env, given the policy's sample `action` at `obs` and that step's
-        `source_outputs` (`extras`); not called during the uniform-random warm-up. HAAR runs the active
-        option here. SAC: `action` itself."""
-        return action
+        """The action executed in the env after the warm-up. SAC: a sample of the policy, `act(obs)`."""
+        return self.act(obs)
 
     def eval_policy(self) -> Callable[[np.ndarray], np.ndarray]:
-        """The policy function (numpy obs -> numpy action) the trainer evaluates; it may also have
-        `observe_done(done)`, which `evaluate` calls after each step. SAC: the actor's deterministic action."""
-        from cuprl.training.evaluate import actor_policy  # late: training imports the learners
-
+        """The policy function the trainer evaluates. SAC: the actor's deterministic action."""
         return actor_policy(self.actor, self.device)
 
     def policy_card(self) -> dict:
@@ -142,12 +137,20 @@ class SACLearner:
         A learner whose policy needs more than the observation (MULTIPOLAR: source actions) overrides it."""
         return self.actor.sample(batch[key])
 
-    # -- hooks for CUP ---------------------------------------------------------------------------
+    # -- inside `update`: the pieces a subclass overrides ------------------------------------------
     def actor_regularizer(
         self, batch: dict[str, torch.Tensor], mean: torch.Tensor, log_std: torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Extra actor-loss term given the actor's (mean, log_std) on batch["obs"]. SAC: none."""
+        """Extra actor-loss term given the actor's (mean, log_std) on batch["obs"], and its logged
+        values (CUP's guidance KL, PTF's imitation). SAC: none."""
         return torch.zeros((), device=self.device), {}
+
+    def actor_info(
+        self, batch: dict[str, torch.Tensor], mean: torch.Tensor, log_std: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Logged after the actor and temperature steps, given the actor's detached (mean, log_std)
+        from before the step (MULTIPOLAR: its weights and residual). SAC: nothing."""
+        return {}
 
     # -- one gradient step -----------------------------------------------------------------------
     def critic_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -191,6 +194,7 @@ class SACLearner:
             "train/alpha": alpha,
             "train/entropy": -log_prob.detach().mean(),
             **info,
+            **self.actor_info(batch, mean.detach().float(), log_std.detach().float()),
         }
 
     @torch.no_grad()
@@ -236,3 +240,8 @@ class SACLearner:
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.num_updates = int(state["num_updates"])
+
+
+def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> SACLearner:
+    """The registry's factory (cuprl.registry): plain SAC ignores `sources`."""
+    return SACLearner(obs_dim, act_dim, cfg.sac, cfg.device)

@@ -7,7 +7,9 @@ action is tanh(u), u ~ N(mean, std). Sources, the target policy and CUP's KL all
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -134,3 +136,13 @@ class QEnsemble(nn.Module):
             else:
                 x = x.relu_()
         return x.float().reshape(self.num_heads, *batch_shape)
+
+
+def actor_policy(actor: nn.Module, device: str | torch.device = "cpu") -> Callable[[np.ndarray], np.ndarray]:
+    """Deterministic action tanh(mean) of a TanhGaussianActor, numpy in and out."""
+
+    @torch.no_grad()
+    def act(obs: np.ndarray) -> np.ndarray:
+        return actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), deterministic=True).cpu().numpy()
+
+    return act

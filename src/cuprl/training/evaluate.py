@@ -11,9 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from cuprl.envs.pool import EnvPool, derive_seed
+from cuprl.policies.networks import actor_policy  # noqa: F401  (re-exported: cuprl eval, the demo)
 
 EVAL_TAG = 2
 MAX_PARALLEL_EVAL_ENVS = 10
@@ -25,16 +25,6 @@ class EvalResult:
     mean_return: float
     returns: list[float]
     successes: list[float]
-
-
-def actor_policy(actor: torch.nn.Module, device: str | torch.device = "cpu") -> Callable[[np.ndarray], np.ndarray]:
-    """Deterministic action tanh(mean) of a TanhGaussianActor, numpy in and out."""
-
-    @torch.no_grad()
-    def act(obs: np.ndarray) -> np.ndarray:
-        return actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), deterministic=True).cpu().numpy()
-
-    return act
 
 
 def evaluate(

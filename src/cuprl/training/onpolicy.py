@@ -1,68 +1,30 @@
-"""The on-policy training path (MAMBA): collect a batch of roll-in / roll-out episodes, update, repeat.
+"""The on-policy trainer (MAMBA): collect a batch of roll-in / roll-out episodes, update, repeat.
 
-`train(cfg)` in `cuprl.training.loop` sends `--algo mamba` here. The run directory is the same as the
-off-policy Trainer's (`cuprl.training.rundir`): config.json, metrics.csv (same columns: step,
-eval/success_rate, eval/return, time_s, steps_per_s, train/*, loss/*), tb/, atomic checkpoints
-loaded with weights_only, policy.safetensors + policy.json; the same `evaluate` every
-cfg.eval_every env steps, and `on_progress(step, last_eval)` every ~100 transitions and after each
-evaluation.
-
-Collection (see `cuprl.learners.mamba` for the equations). Each env copy runs episodes of two
-kinds, balanced by env steps as the authors' code does: learner episodes (the learner acts
-throughout), and mixed episodes (the learner rolls in for t_e ~ Uniform{0..H-1} steps, then a
-uniformly drawn source k rolls out to the episode's end). Every env transition, roll-outs included,
-counts toward cfg.steps. A batch is cfg.mamba.batch_steps transitions (fewer at the end of the
-budget); at its end every segment in progress is cut (bootstrapped), then:
-  1. each V_k is trained on its source's roll-out buffer (roll-out steps of source k only);
-  2. the learner's steps get the max-baseline advantage with the updated V_k; PPO-clip epochs.
-
-Checkpoints are written at batch boundaries only, with the env copies' episodes in progress (exact
-EnvPool state), each copy's roll-in/roll-out phase and every RNG stream, so a run resumed from a
-checkpoint continues exactly as the uninterrupted run would. Evaluations may fall inside a batch
-(the policy does not change within one); a resumed run redoes those after its checkpoint.
+`train(cfg)` in `cuprl.training.loop` runs it for `--algo mamba` (cuprl.registry). The run directory,
+checkpoints, evaluation, export and the loop are the shared `cuprl.training.skeleton.RunSkeleton`;
+this module adds the collection of docs/baselines.md (MAMBA) and the update order: each V_k on its
+source's roll-outs, then the learner's PPO epochs with the max-baseline advantage. Checkpoints fall
+on batch boundaries only; evaluations may fall inside a batch (the policy does not change within one).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
-import random
-import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from cuprl.config import TrainConfig, to_dict
-from cuprl.envs.pool import EnvPool, derive_seed
+from cuprl.config import TrainConfig
+from cuprl.envs.factory import EnvSpec
+from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
-from cuprl.learners.mamba import MAMBALearner, max_baseline_advantage, nonfinite_losses, segment_returns
-from cuprl.policies.export import save_policy
-from cuprl.sources.base import SourcePolicy, limit_source_means
-from cuprl.sources.specs import load_sources
-from cuprl.training.evaluate import actor_policy, evaluate
-from cuprl.training.loop import (
-    ENV_TAG,
-    apply_resumable_changes,
-    check_resume_steps,
-    check_state_finite,
-    default_run_dir,
-    eval_row,
-    log_row,
-    prepare_run_dir,
-    resume_record,
-    validate_config,
-)
-from cuprl.training.rundir import (
-    MetricsCSV,
-    latest_checkpoint,
-    load_resumable_checkpoint,
-    save_checkpoint,
-    write_config,
-)
+from cuprl.learners import build_learner
+from cuprl.learners.mamba import max_baseline_advantage, nonfinite_losses, segment_returns
+from cuprl.policies.networks import actor_policy
+from cuprl.sources.base import SourcePolicy
+from cuprl.training.skeleton import RunSkeleton
 
 SWITCH_TAG, MINIBATCH_TAG = 5, 6
 DEFAULT_HORIZON = 1000
@@ -104,32 +66,24 @@ def segment_ends(done: np.ndarray) -> np.ndarray:
     return end
 
 
-class OnPolicyTrainer:
+class OnPolicyTrainer(RunSkeleton):
     """One MAMBA run. `OnPolicyTrainer(cfg).run()` trains, or resumes when cfg.resume is set."""
 
+    non_finite_hint = "(try a lower --mamba.policy-lr or --mamba.value-lr)"
+    evaluate_at_budget = False  # the last batch is updated before the final evaluation
+
     def __init__(self, cfg: TrainConfig, sources: list[SourcePolicy] | None = None):
-        validate_config(cfg, sources_given=bool(sources))
         validate_mamba(cfg)
-        self.cfg = cfg
-        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-        self._saved_config = prepare_run_dir(cfg, self.run_dir)
-        if cfg.torch_threads:
-            torch.set_num_threads(cfg.torch_threads)
-        random.seed(cfg.seed)
-        np.random.seed(cfg.seed % 2**32)
-        torch.manual_seed(cfg.seed)
-        self.device = torch.device(cfg.device)
-        n = cfg.num_envs
-        self.pool = EnvPool(cfg.task, [derive_seed(cfg.seed, ENV_TAG, i) for i in range(n)],
-                            fixed_goals=cfg.fixed_goals)
-        spec = self.pool.spec
-        if sources is None:
-            sources = load_sources(cfg.source_specs(), spec.observation_dim, spec.action_dim, cfg.device)
-        for s in sources:
-            s.check_compatible(spec.observation_dim, spec.action_dim)
-        self.sources = limit_source_means(sources, cfg.source_mean_limit)
-        sources = self.sources
-        self.learner = MAMBALearner(spec.observation_dim, spec.action_dim, cfg.mamba, sources, cfg.device)
+        super().__init__(cfg, sources)
+
+    def resume_slack(self) -> int:
+        return self.cfg.mamba.batch_steps
+
+    def make_learner(self, spec: EnvSpec):
+        return build_learner(self.cfg, spec.observation_dim, spec.action_dim, self.sources)
+
+    def setup(self, spec: EnvSpec) -> None:
+        cfg, n = self.cfg, self.cfg.num_envs
         self.horizon = spec.max_episode_steps or DEFAULT_HORIZON
         self.switch_rng = np.random.default_rng(derive_seed(cfg.seed, SWITCH_TAG))
         self.minibatch_gen = torch.Generator().manual_seed(derive_seed(cfg.seed, MINIBATCH_TAG))
@@ -137,13 +91,8 @@ class OnPolicyTrainer:
         self.value_buffers = [
             {"obs": torch.zeros(0, obs_dim), "ret": torch.zeros(0), "boot": torch.zeros(0),
              "final_obs": torch.zeros(0, obs_dim)}
-            for _ in sources
+            for _ in self.sources
         ]
-        self.metrics = MetricsCSV(self.run_dir / "metrics.csv")
-        self.step, self.next_eval, self.next_checkpoint = 0, cfg.eval_every, cfg.checkpoint_every or cfg.eval_every
-        self.elapsed, self.train_time = 0.0, 0.0
-        self.last_eval: dict[str, float] = {}
-        self.recent_episodes: list[dict[str, float]] = []
         self.accum: dict[str, list[float]] = {}
         # per env copy: is its episode mixed, steps into it, switch time t_e, who acts (LEARNER or k)
         self.ep_mixed = np.zeros(n, dtype=bool)
@@ -151,25 +100,24 @@ class OnPolicyTrainer:
         self.ep_switch = np.zeros(n, dtype=np.int64)
         self.controller = np.full(n, LEARNER, dtype=np.int64)
         self.steps_learner_eps, self.steps_mixed_eps = 0, 0
-        if cfg.resume and latest_checkpoint(self.run_dir) is not None:
-            self._restore(latest_checkpoint(self.run_dir))
-            apply_resumable_changes(self, self._saved_config)
-        else:
-            self.obs = self.pool.reset()
-            for i in range(n):
-                self._start_episode(i)
-            if self.metrics.rows:  # killed before its first checkpoint: those rows are redone
-                self.metrics.truncate_after(0)
-        from torch.utils.tensorboard import SummaryWriter
 
-        self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
-        write_config(self.run_dir, to_dict(cfg), {
-            "seed": cfg.seed,
-            "env_spec": dataclasses.asdict(spec),
-            "sources": [s.name for s in sources],
-            "resumed_from_step": self.step,
-            "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
-        })
+    def fresh_start(self) -> None:
+        for i in range(self.cfg.num_envs):
+            self._start_episode(i)
+
+    def iteration(self, tick: Callable[[], None]) -> None:
+        self.update(self.collect(tick))
+
+    def eval_policy(self):
+        return actor_policy(self.learner.actor, self.device)
+
+    def policy_card(self) -> dict:
+        return {}
+
+    def interval_means(self) -> dict[str, float]:
+        means = {k: float(np.mean(v)) for k, v in sorted(self.accum.items())}
+        self.accum = {}
+        return means
 
     # ----- roll-in / roll-out -------------------------------------------------------------------
     def _start_episode(self, i: int) -> None:
@@ -252,10 +200,7 @@ class OnPolicyTrainer:
         info["mamba/rollout_fraction"] = float((flat["controller"] != LEARNER).mean())
         bad = nonfinite_losses(info)
         if bad:
-            ckpt = latest_checkpoint(self.run_dir)
-            kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
-            raise CuprlError(f"non-finite {', '.join(bad)} near step {self.step}; training stopped, {kept} "
-                             "(try a lower --mamba.policy-lr or --mamba.value-lr)")
+            self.stop_non_finite(bad)
         for k, v in info.items():
             if math.isfinite(v):
                 self.accum.setdefault(k, []).append(v)
@@ -274,136 +219,27 @@ class OnPolicyTrainer:
         for name, v in new.items():
             buf[name] = torch.cat([buf[name], v.to(buf[name].dtype)])[-cap:]
 
-    # ----- evaluation, checkpoint, export ------------------------------------------------------
-    def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
-        cfg = self.cfg
-        result = evaluate(actor_policy(self.learner.actor, self.device), cfg.task, cfg.seed, cfg.eval_episodes,
-                          fixed_goals=cfg.fixed_goals)
-        row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
-        row.update({k: float(np.mean(v)) for k, v in sorted(self.accum.items())})
-        row["num_updates"] = self.learner.num_updates
-        log_row(self.metrics, self.tb, row)
-        self.last_eval = {"step": self.step, "success_rate": result.success_rate, "return": result.mean_return}
-        self.accum, self.recent_episodes = {}, []
-        return row
-
-    def _state(self) -> dict[str, Any]:
-        meta = {
-            "step": self.step, "next_eval": self.next_eval, "next_checkpoint": self.next_checkpoint,
-            "elapsed": self.elapsed, "train_time": self.train_time, "last_eval": self.last_eval,
-            "recent_episodes": self.recent_episodes, "accum": self.accum,
-            "switch_rng": self.switch_rng.bit_generator.state, "pool": self.pool.state_dict(),
+    # ----- checkpoint ---------------------------------------------------------------------------
+    def extra_state(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        return {"value_buffers": self.value_buffers, "minibatch_rng": self.minibatch_gen.get_state()}, {
+            "accum": self.accum,
+            "switch_rng": self.switch_rng.bit_generator.state,
             "ep_mixed": self.ep_mixed.tolist(), "ep_t": self.ep_t.tolist(), "ep_switch": self.ep_switch.tolist(),
             "controller": self.controller.tolist(),
             "steps_learner_eps": self.steps_learner_eps, "steps_mixed_eps": self.steps_mixed_eps,
         }
-        return {
-            "learner": self.learner.state_dict(),
-            "value_buffers": self.value_buffers,
-            "torch_rng": torch.get_rng_state(),
-            "minibatch_rng": self.minibatch_gen.get_state(),
-            "meta_json": json.dumps(meta),
-        }
 
-    def _restore(self, path: Path) -> None:
-        path, state = load_resumable_checkpoint(self.run_dir)
-        try:
-            self.learner.load_state_dict(state["learner"])
-            if len(state["value_buffers"]) != len(self.value_buffers):
-                raise ValueError("a different number of sources")
-            self.value_buffers = [dict(b) for b in state["value_buffers"]]
-            meta = json.loads(state["meta_json"])
-            self.obs = self.pool.load_state_dict(meta["pool"])
-        except (KeyError, ValueError, RuntimeError) as e:
-            raise CuprlError(f"checkpoint {path} does not fit this run ({type(e).__name__}: {e})") from None
-        torch.set_rng_state(state["torch_rng"])
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        if len(state["value_buffers"]) != len(self.value_buffers):
+            raise ValueError("a different number of sources")
+        self.value_buffers = [dict(b) for b in state["value_buffers"]]
+
+    def restore_extra(self, state: dict[str, Any], meta: dict[str, Any]) -> None:
         self.minibatch_gen.set_state(state["minibatch_rng"])
         self.switch_rng.bit_generator.state = meta["switch_rng"]
-        self.step, self.next_eval = int(meta["step"]), int(meta["next_eval"])
-        self.next_checkpoint = int(meta["next_checkpoint"])
-        self.elapsed, self.train_time = float(meta["elapsed"]), float(meta["train_time"])
-        self.last_eval, self.recent_episodes, self.accum = meta["last_eval"], meta["recent_episodes"], meta["accum"]
+        self.accum = meta["accum"]
         self.ep_mixed = np.asarray(meta["ep_mixed"], dtype=bool)
         self.ep_t = np.asarray(meta["ep_t"], dtype=np.int64)
         self.ep_switch = np.asarray(meta["ep_switch"], dtype=np.int64)
         self.controller = np.asarray(meta["controller"], dtype=np.int64)
         self.steps_learner_eps, self.steps_mixed_eps = int(meta["steps_learner_eps"]), int(meta["steps_mixed_eps"])
-        check_resume_steps(self.cfg, self.step, path)
-        self.metrics.truncate_after(self.step)
-
-    def save(self) -> Path:
-        """Checkpoint now, unless the networks or optimisers went non-finite (the last good one is kept)."""
-        state = self._state()
-        bad = check_state_finite(state["learner"])
-        if bad:
-            ckpt = latest_checkpoint(self.run_dir)
-            kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
-            raise CuprlError(f"non-finite {', '.join(bad[:3])} near step {self.step}; training stopped, {kept} "
-                             "(try a lower --mamba.policy-lr or --mamba.value-lr)")
-        return save_checkpoint(self.run_dir, self.step, state)
-
-    def export_policy(self) -> None:
-        cfg, ev = self.cfg, self.last_eval
-        save_policy(self.run_dir, self.learner.actor, {
-            "name": f"{cfg.task}-{cfg.algo}-s{cfg.seed}",
-            "task": cfg.task,
-            "algo": cfg.algo,
-            "made_by": f"cuprl train --algo {cfg.algo}",
-            "env_steps": self.step,
-            "eval": {"episodes": cfg.eval_episodes, "success_rate": ev.get("success_rate"),
-                     "mean_return": ev.get("return"), "at_step": ev.get("step")},
-            "action_low": list(self.pool.spec.action_low),
-            "action_high": list(self.pool.spec.action_high),
-        })
-
-    # ----- the loop ----------------------------------------------------------------------------
-    def run(self, on_progress: Callable[[int, dict[str, float]], None] | None = None) -> dict[str, Any]:
-        """Train to cfg.steps. `on_progress(step, last_eval)` is called every 100 transitions or so."""
-        from cuprl.training.progress import Progress
-
-        cfg = self.cfg
-        mark = {"step": self.step, "train_time": self.train_time, "t": time.perf_counter()}
-
-        def tick() -> None:  # time accounting, progress, evaluations due inside a batch
-            now = time.perf_counter()
-            self.train_time += now - mark["t"]
-            self.elapsed += now - mark["t"]
-            mark["t"] = now
-            progress.update(self.step, self.last_eval.get("success_rate"))
-            if on_progress is not None and self.step % 100 < cfg.num_envs:
-                on_progress(self.step, self.last_eval)
-            if self.step >= self.next_eval:
-                self._eval_now(progress, on_progress, mark)
-
-        with Progress(cfg, self.run_dir, start=self.step) as progress:
-            while self.step < cfg.steps:
-                batch = self.collect(tick)
-                t0 = time.perf_counter()
-                self.update(batch)
-                now = time.perf_counter()
-                self.train_time += now - t0
-                self.elapsed += now - mark["t"]
-                mark["t"] = now
-                if self.step >= self.next_checkpoint or self.step >= cfg.steps:
-                    self.save()
-                    while self.next_checkpoint <= self.step:
-                        self.next_checkpoint += cfg.checkpoint_every or cfg.eval_every
-            if not self.last_eval or self.last_eval.get("step") != self.step:
-                self._eval_now(progress, on_progress, mark)
-                self.save()
-        self.export_policy()
-        self.pool.close()
-        self.tb.close()
-        return {"run_dir": str(self.run_dir), "step": self.step, **self.last_eval}
-
-    def _eval_now(self, progress: Any, on_progress: Callable | None, mark: dict[str, float]) -> None:
-        t0 = time.perf_counter()
-        row = self.evaluate_and_log(self.step - int(mark["step"]), self.train_time - mark["train_time"])
-        progress.log_row(row)
-        if on_progress is not None:
-            on_progress(self.step, self.last_eval)
-        mark["step"], mark["train_time"] = self.step, self.train_time
-        while self.next_eval <= self.step:
-            self.next_eval += self.cfg.eval_every
-        mark["t"] = time.perf_counter()
-        self.elapsed += mark["t"] - t0  # wall-clock includes evaluations, train_time does not (as in loop.py)

@@ -6,6 +6,10 @@
       tb/                TensorBoard event files
       checkpoints/       step_XXXXXXXXXX.pt + .sha256, written atomically; the two newest are kept
       policy.safetensors + policy.json   the exported final policy and its card
+
+Every rule about a run directory lives here: its default name, the checks before a run writes to it
+(`prepare_run_dir`: no overwrite without --resume, which settings a resume may change), the resume
+record in config.json, metrics.csv and checkpoints. Both trainers use it (cuprl.training.skeleton).
 """
 
 from __future__ import annotations
@@ -14,8 +18,10 @@ import csv
 import hashlib
 import io
 import json
+import math
 import platform
 import sys
+import tempfile
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -23,8 +29,10 @@ from typing import Any
 
 import torch
 
+from cuprl.config import TrainConfig, to_dict
 from cuprl.errors import CuprlError
 from cuprl.policies.export import atomic_write_bytes, atomic_write_json, sha256_file
+from cuprl.registry import resumable_lr_fields
 
 CHECKPOINT_FORMAT = "cuprl-checkpoint-v1"
 KEEP_CHECKPOINTS = 2
@@ -181,3 +189,144 @@ def load_resumable_checkpoint(run_dir: Path, warn: Callable[[str], None] | None 
 
 def _warn(message: str) -> None:
     print(f"cuprl: warning: {message}", file=sys.stderr, flush=True)
+
+
+# ----- preparing a run directory, resuming ------------------------------------------------------
+# Fields that may change when a run is resumed (applied, and recorded in config.json under "resumes");
+# any other difference is refused. Dotted names are fields of a section. Everything here changes how
+# far the run goes, how it is watched, where it runs or the optimisers' step sizes (every method's
+# learning rates, from cuprl.registry); nothing changes what was collected or the shape of any network
+# or buffer.
+RESUMABLE_CHANGES = {
+    "steps", "resume", "progress", "device", "torch_threads", "run_dir",
+    "eval_every", "eval_episodes", "checkpoint_every",
+    *sorted(resumable_lr_fields()),
+}
+_TMP_NAMES = ("config.json", "metrics.csv", "policy.json", "policy.safetensors")
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    return Path("runs") / f"{cfg.task}-{cfg.algo}-s{cfg.seed}"
+
+
+def flatten_config(d: dict, defaults: dict, prefix: str = "") -> dict[str, Any]:
+    """{"sac": {"gamma": 0.99}} -> {"sac.gamma": 0.99}; keys missing from `d` take `defaults`
+    (a section or field added to TrainConfig after the run was made counts as its default)."""
+    out: dict[str, Any] = {}
+    for k, default in defaults.items():
+        v = d.get(k, default) if isinstance(d, dict) else default
+        if isinstance(default, dict):
+            out.update(flatten_config(v if isinstance(v, dict) else {}, default, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def config_differences(now: dict, saved: dict) -> list[tuple[str, Any, Any]]:
+    """(dotted field, value now, saved value) for every field of two config dicts that differs."""
+    defaults = to_dict(TrainConfig())
+    a, b = flatten_config(now, defaults), flatten_config(saved, defaults)
+    return [(k, a[k], b[k]) for k in sorted(a) if json.dumps(a[k]) != json.dumps(b[k])]
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return " ".join(map(str, value)) or "(none)"
+    return str(value)
+
+
+def _check_writable(d: Path) -> None:
+    """`d` (or, when it does not exist yet, the folder it would be made in) is a writable folder."""
+    if d.exists() and not d.is_dir():
+        raise CuprlError(f"--run-dir {d} exists and is not a directory; choose another --run-dir")
+    probe = d
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise CuprlError(f"--run-dir {d}: {probe} is a file, not a directory; choose another --run-dir")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise CuprlError(f"--run-dir {d}: cannot write in {probe} ({e.strerror}); choose a writable --run-dir") \
+            from None
+
+
+def _remove_stale_temp_files(d: Path) -> None:
+    """Temp files of writes that a kill interrupted (atomic writes leave `.NAME.*.tmp` beside NAME)."""
+    for folder in (d, checkpoint_dir(d)):
+        if not folder.is_dir():
+            continue
+        for p in folder.glob(".*.tmp"):
+            name = p.name[1:]
+            if name.startswith(("step_", *_TMP_NAMES)) and p.is_file():
+                p.unlink(missing_ok=True)
+
+
+def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict | None:
+    """Check `d` before anything is written: refuse to overwrite a run without --resume, to resume
+    with changed settings (naming each; RESUMABLE_CHANGES may change), or to resume a run whose
+    checkpoints are gone but whose results are there. Returns the saved config when resuming.
+    Creates nothing (the trainer's first write makes `d`), so a run refused later leaves no folder.
+    `slack`: env steps a checkpoint may lag its due step (the trainer's collection unit; default
+    cfg.num_envs)."""
+    _check_writable(d)
+    has_run = (d / "config.json").exists() or latest_checkpoint(d) is not None
+    if has_run and not cfg.resume:
+        raise CuprlError(
+            f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
+        )
+    if not (cfg.resume and has_run):
+        return None
+    saved = read_config(d)["config"]
+    diff = [(k, a, b) for k, a, b in config_differences(to_dict(cfg), saved) if k not in RESUMABLE_CHANGES]
+    if diff:
+        shown = ", ".join(f"{k.replace('_', '-')} {_show(a)} (saved: {_show(b)})" for k, a, b in diff)
+        raise CuprlError(
+            f"cannot resume {d}: {shown} differ from the saved run; a resumed run may change only "
+            "--steps, --eval-every, --eval-episodes, --checkpoint-every, learning rates, --device, "
+            "--torch-threads and --progress (start a new run with another --run-dir to change the rest)"
+        )
+    if latest_checkpoint(d) is None:
+        _refuse_resume_without_checkpoint(cfg, d, saved, cfg.num_envs if slack is None else slack)
+    _remove_stale_temp_files(d)
+    return saved
+
+
+def _refuse_resume_without_checkpoint(cfg: TrainConfig, d: Path, saved: dict, slack: int) -> None:
+    """A run with no checkpoint restarts from step 0, which is right only if it never got past its
+    first checkpoint (killed before, or between logging and saving it); otherwise its checkpoints
+    were deleted and a restart would redo and overwrite its results."""
+    steps = [int(r["step"]) for r in read_metrics(d) if math.isfinite(r.get("step", math.nan))]
+    every = saved.get("checkpoint_every") or saved.get("eval_every") or cfg.eval_every
+    exported = (d / "policy.json").exists()
+    if exported or (steps and max(steps) >= every + slack):
+        what = [f"metrics.csv runs to step {max(steps)}"] if steps else []
+        what += ["its policy was exported"] if exported else []
+        raise CuprlError(
+            f"cannot resume {d}: it has no checkpoint ({d / 'checkpoints'} is empty or missing) but "
+            f"{' and '.join(what)}; resuming would redo and overwrite them. Restore the checkpoint, or start a "
+            "new run with another --run-dir"
+        )
+
+
+def resume_record(run_dir: Path, cfg: TrainConfig, saved: dict | None, step: int) -> list[dict]:
+    """config.json's "resumes": one entry per resume, with the settings it changed (old, new)."""
+    if saved is None:
+        return []
+    try:
+        history = list(read_config(run_dir).get("resumes", []))
+    except CuprlError:
+        history = []
+    changed = {
+        k: [b, a] for k, a, b in config_differences(to_dict(cfg), saved) if k not in ("resume", "run_dir")
+    }
+    return [*history, {"at_step": step, "changed": changed}]
+
+
+def check_resume_steps(cfg: TrainConfig, step: int, path: Path) -> None:
+    if cfg.steps < step:
+        raise CuprlError(
+            f"--steps {cfg.steps} is below the step of the checkpoint {path.name} ({step}); "
+            f"a resumed run can only go on: pass --steps {step} or more"
+        )
