@@ -102,7 +102,8 @@ def _config(**kw) -> CUPConfig:
     cfg = CUPConfig(kl_start=0, **kw)  # the paper's beta1, beta2, k and head reduction: the defaults
     if hasattr(cfg, "score_log_prob"):
         cfg = dataclasses.replace(cfg, score_log_prob="tanh")  # the paper's exact log pi in Eq. (7)
-    return cfg
+    # the exact values are fp32 arithmetic; the bf16 scoring pass (the default) is checked apart below
+    return dataclasses.replace(cfg, score_precision="fp32")
 
 
 def _learner(cfg: CUPConfig | None = None) -> CUPLearner:
@@ -178,6 +179,19 @@ def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch):
         beta1, beta2 = kw.pop("beta1"), kw.pop("beta2")
         other = hand_regularizer(eps, beta1, beta2, **kw)["reg"]
         assert abs(other - hand["reg"]) > 0.02 * abs(hand["reg"]), wrong  # > 100x the tolerance
+
+
+def test_bf16_scoring_pass_picks_the_hand_computed_guidance(monkeypatch):
+    """The default scoring precision (bf16) on the same case: the same guidance per state, and EA within
+    bf16's rounding of the scores (8 significant bits: 2^-8 of their magnitude, twice for a difference)."""
+    learner = _learner(dataclasses.replace(_config(), score_precision="bf16"))
+    reg, info, eps = _run(learner, monkeypatch)
+    hand = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2)
+    for i, name in enumerate(learner.candidate_names):
+        assert float(info[f"cup/select/{name}"]) == pytest.approx(float(np.mean(hand["g"] == i)))
+    bound = 2 * 2.0**-8 * float(np.abs(hand["score"]).max())
+    assert abs(float(info["cup/ea"]) - float(hand["ea"].mean())) <= bound
+    assert float(reg) > 0
 
 
 def test_kl_is_target_to_guidance_not_the_reverse(monkeypatch):

@@ -55,8 +55,9 @@ class CUPConfig:
     """exact: closed-form KL of the pre-tanh Gaussians summed over dims; authors: their code's formula"""
     guided_exploration: float = 0.0
     """beyond the paper (QMP/IOB idea): probability of acting with the guidance policy's sample"""
-    score_precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16 runs the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost) under autocast"""
+    score_precision: Literal["fp32", "bf16"] = "bf16"
+    """precision of the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost): bf16 picks the
+    same guidance as fp32 as often as fp32 agrees with itself on fresh samples (benchmarks/results/score_precision)"""
     score_log_prob: Literal["tanh", "gaussian"] = "tanh"
     """log pi in Eq. (7)'s score: tanh = exact tanh-Gaussian (the paper); gaussian = pre-tanh density without
     the tanh term, as the authors' code scores sources (docs/design.md)"""
@@ -260,8 +261,12 @@ def preset(name: str, algo: str = "sac") -> TrainConfig:
             updates_per_iteration=1,
             random_steps=5_000,
             eval_every=10_000,
-            torch_threads=1,  # two runs side by side, one per core; 2 threads contend badly (FACTS §3)
-            sac=SACConfig(hidden=(256, 256), batch_size=256),
+            torch_threads=1,  # two runs side by side, one per core; 2 threads contend badly (docs/design.md)
+            # Initial temperature 0.1 for every method (the paper: 1.0): at 1.0 the -alpha log pi term of
+            # Eq. 7 keeps the narrow sources from ever being chosen in a short run (selection_study), and the
+            # search on hammer-v3 found no setting of it that SAC or CUP learns better with at 20k steps
+            # (benchmarks/results/preset_search/).
+            sac=SACConfig(hidden=(256, 256), batch_size=256, init_temperature=0.1),
             cup=CUPConfig(kl_start=10_000),
         )
     raise ValueError(f"unknown preset {name!r}; choose cpu or paper")
