@@ -32,9 +32,13 @@ from cuprl.sources.zoo import ZOO_TASKS  # noqa: E402
 
 SAC_ZOO_DIR = ZOO_DIR / "sac"
 RESULTS = Path(__file__).resolve().parent / "results"
-# Per-task overrides of make_sac_like_policy's knobs (limit, log_std, ...). Empty: L = 2 and the
-# calibrated std reach >= 0.9 deterministic success on every task (benchmarks/results/zoo_sac.md).
-TASK_OVERRIDES: dict[str, dict] = {}
+# Per-task overrides of make_sac_like_policy's knobs (limit, log_std, epochs, lr). peg-insert-side and
+# shelf-place: clones with pre-tanh means up to |93| and |59|; 30 epochs at lr 3e-4 left the mean fit
+# far off (RMSE 0.34 and 0.28 pre-tanh; peg-insert-side then 0.72 deterministic success).
+TASK_OVERRIDES: dict[str, dict] = {
+    "peg-insert-side-v3": {"epochs": 150, "lr": 1e-3},
+    "shelf-place-v3": {"epochs": 150, "lr": 1e-3},
+}
 
 
 def write_results() -> None:
