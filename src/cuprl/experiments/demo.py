@@ -136,10 +136,12 @@ def write_demo_summary(demo: DemoConfig, runs, out: Path, wall_s: float, trained
         f"{[round(v, 3) for v in cmp.other_auc]}. CUP: {cup_settings(cup_cfg)}; sources {', '.join(demo.sources)}. "
         f"Wall time of the command that trained the runs: {wall_s / 60:.1f} min. The digits differ from one CPU "
         "to another (floating-point results drift after a few thousand steps); the verdict is what is meant to "
-        "hold, and is checked on a second group of seeds (`--seed-start 3`).", "", video_line, "",
+        "hold: check it on another group of seeds with `--seed-start N`.", "", video_line, "",
     ]
-    with report.open("a") as f:
-        f.write("\n".join(lines))
+    # the verdict goes right under the report's first paragraph: it is what the demo is run for
+    body = report.read_text().split("\n## ", 1)
+    rest = "\n## " + body[1] if len(body) > 1 else ""
+    report.write_text(body[0].rstrip("\n") + "\n" + "\n".join(lines) + rest)
     (out / "demo.json").write_text(json.dumps({
         "demo": dataclasses.asdict(demo), "wall_s": wall_s, "comparison": cmp.to_dict(),
     }, indent=2, default=str) + "\n")

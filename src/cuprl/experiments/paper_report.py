@@ -337,6 +337,15 @@ def plot_ea(records: Sequence[RunRecord], path: Path, title: str) -> Path | None
     return path
 
 
+def _shown(path: Path, out: Path) -> str:
+    """A run's path as the report shows it: relative to the report folder when below it (so a copied or
+    committed report stays readable), else as given."""
+    try:
+        return Path(path).resolve().relative_to(Path(out).resolve()).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def _fmt(x: float, digits: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -398,7 +407,7 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | N
     rel = lambda p: p.relative_to(out).as_posix()  # noqa: E731
     md = ["# cuprl report", "",
           f"{len(runs)} runs: {len(groups)} task(s) ({', '.join(groups)}), methods {', '.join(labels)}. "
-          f"Inputs: {', '.join(f'`{d}`' for d in dirs)}.", ""]
+          f"Inputs: {', '.join(f'`{_shown(Path(d), out)}`' for d in dirs)}.", ""]
     if notices:
         md += ["Notices:", ""] + [f"- {n}" for n in notices] + [""]
     md += ["## Final success per task", "",
@@ -461,7 +470,8 @@ def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | N
     else:
         md += ["No run has analysis/ea_along_episode.csv (a sweep writes it when a CUP run finishes; or run "
                "`cuprl analyze-ea RUN_DIR`).", ""]
-    md += ["## Runs", ""] + [f"- `{r.path}` ({r.task}, {r.label}, seed {r.seed}, {r.last_step} steps)" for r in runs]
+    md += ["## Runs", ""] + [f"- `{_shown(r.path, out)}` ({r.task}, {r.label}, seed {r.seed}, {r.last_step} steps)"
+                             for r in runs]
     report = out / "report.md"
     report.write_text("\n".join(md) + "\n")
     summary = {"runs": len(runs), "tasks": list(groups), "methods": labels, "reference": ref, "table": table,
