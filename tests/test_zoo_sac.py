@@ -1,0 +1,135 @@
+"""The SAC-like zoo (`zoo-sac:TASK`): every clone has one, it loads, is intact, and its card's numbers hold."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from cuprl.envs import make_env
+from cuprl.envs.pool import derive_seed
+from cuprl.errors import CuprlError
+from cuprl.policies.export import load_policy, read_card, save_policy, sha256_file
+from cuprl.policies.networks import TanhGaussianActor
+from cuprl.sources import load_source
+from cuprl.sources.sac_like import calibrate_log_std, make_sac_like_policy, mean_log_pi, soft_limit
+from cuprl.sources.specs import ZOO_DIR
+from cuprl.sources.zoo import ZOO_TASKS
+
+torch.set_num_threads(1)
+SAC_DIR = ZOO_DIR / "sac"
+# The fit aims at L * tanh(mean / L) with L = 2 but overshoots at the extremes (measured: 2.1-3.3 on the
+# fit states; up to 5.85 on push-back's own stochastic states, which drift off the clone's path); the
+# clones reach |33|. tanh(3.5) = 0.998.
+MAX_ABS_MEAN = {"fit_states": 3.5, "own_stochastic_eval_states": 6.0}
+# Not built yet (their clones' means reach |59|-|93|; the 30-epoch fit missed 0.9 success on
+# peg-insert-side): benchmarks/results/zoo_sac.md. Each is one `make_sac_zoo.py --tasks TASK` away.
+NOT_BUILT = ("coffee-button-v3", "drawer-close-v3", "peg-insert-side-v3", "shelf-place-v3")
+BUILT = tuple(t for t in ZOO_TASKS if t not in NOT_BUILT)
+
+
+def test_the_shipped_sac_like_policies_are_the_built_ones():
+    assert sorted(p.stem for p in SAC_DIR.glob("*.safetensors")) == sorted(BUILT)
+    assert sorted(p.stem for p in SAC_DIR.glob("*.json")) == sorted(BUILT)
+
+
+@pytest.mark.parametrize("task", BUILT)
+def test_card_numbers_meet_the_thresholds(task):
+    card = read_card(SAC_DIR / f"{task}.json")
+    assert card["name"] == f"zoo-sac:{task}" and card["task"] == task
+    assert card["sha256"] == sha256_file(SAC_DIR / f"{task}.safetensors")
+    assert card["built_from"]["sha256"] == sha256_file(ZOO_DIR / f"{task}.safetensors")  # from today's clone
+    for where in ("fit_states", "own_stochastic_eval_states"):
+        assert 3.0 <= card["mean_log_pi_own_task"][where]["value"] <= 5.0
+        assert card["mean_log_pi_own_task"][where]["states"] >= 1000
+        assert card["max_abs_pre_tanh_mean"][where] <= MAX_ABS_MEAN[where]
+    det, sto = card["eval"]["deterministic"], card["eval"]["stochastic"]
+    assert det["episodes"] == sto["episodes"] == 50
+    assert det["success_rate"] >= 0.9
+    assert 0.0 <= sto["success_rate"] <= 1.0
+    assert card["command"].startswith("python benchmarks/make_sac_zoo.py --tasks " + task)
+    assert card["build_seconds"] > 0
+
+
+@pytest.mark.parametrize("task", BUILT)
+def test_spec_loads_with_the_cards_constant_std(task):
+    source = load_source(f"zoo-sac:{task}", 39, 4)
+    assert source.name == f"zoo-sac:{task}"
+    card = read_card(SAC_DIR / f"{task}.json")
+    mean, log_std = source.distribution(torch.randn(8, 39))
+    assert mean.shape == (8, 4) and torch.isfinite(mean).all()
+    torch.testing.assert_close(log_std, torch.full_like(log_std, card["log_std"]), rtol=0, atol=1e-5)
+
+
+def test_missing_task_error_lists_what_exists():
+    with pytest.raises(CuprlError, match=r"no policy for 'nope-v3'; it has: .*push-v3") as e:
+        load_source("zoo-sac:nope-v3", 39, 4)
+    assert "\n" not in str(e.value)
+
+
+def test_tampered_weights_are_refused(tmp_path):
+    for ext in (".safetensors", ".json"):
+        (tmp_path / f"policy{ext}").write_bytes((SAC_DIR / f"reach-v3{ext}").read_bytes())
+    with open(tmp_path / "policy.safetensors", "r+b") as f:
+        f.seek(-4, 2)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(CuprlError, match="sha256"):
+        load_policy(tmp_path)
+
+
+@pytest.mark.parametrize("task", ["reach-v3", "pick-place-v3"])
+def test_log_pi_on_held_out_rollout_states_matches_the_card(task):
+    """200 states of one fresh-goal stochastic episode on env seeds no build used: log pi near the card's."""
+    actor, card = load_policy(SAC_DIR / f"{task}.safetensors")
+    env = make_env(task, derive_seed(12345, 7))
+    gen = torch.Generator().manual_seed(0)
+    states = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        obs, _ = env.reset()
+        for _ in range(200):
+            states.append(np.asarray(obs, dtype=np.float32))
+            a = actor.act(torch.as_tensor(states[-1]), deterministic=False, generator=gen)
+            obs, *_ = env.step(a.numpy())
+    env.close()
+    with torch.no_grad():
+        mean, log_std = actor(torch.from_numpy(np.stack(states)))
+    lp = mean_log_pi(mean, log_std, samples=8)
+    assert abs(lp - card["mean_log_pi_own_task"]["fit_states"]["value"]) < 1.0
+    assert float(mean.abs().max()) <= MAX_ABS_MEAN["own_stochastic_eval_states"]
+
+
+def test_calibration_hits_the_target_on_the_decreasing_branch():
+    gen = torch.Generator().manual_seed(1)  # not mean_log_pi's noise seed (0): independent draws
+    mean = soft_limit(torch.randn(4000, 4, generator=gen) * 0.5, 2.0)
+    c, lp = calibrate_log_std(mean, 4.0)
+    assert abs(lp - 4.0) < 0.02
+    assert mean_log_pi(mean, torch.full_like(mean, c - 0.3)) > lp > mean_log_pi(mean, torch.full_like(mean, c + 0.3))
+
+
+def test_tiny_build_on_a_toy_task(tmp_path):
+    torch.manual_seed(0)
+    clone = TanhGaussianActor(4, 2, (16, 16), log_std_min=math.log(0.1))
+    with torch.no_grad():
+        clone.net[-1].weight.mul_(30.0)  # saturated like the clones
+    save_policy(tmp_path / "clone.safetensors", clone, {"name": "toy-clone"})
+    card = make_sac_like_policy(
+        "cuprl/PointGoal-v0",
+        tmp_path / "clone.safetensors",
+        tmp_path / "out.safetensors",
+        target_log_pi=2.0,
+        episodes=4,
+        epochs=60,
+        lr=3e-3,
+        eval_episodes=2,
+        num_envs=2,
+        log=lambda _: None,
+    )
+    assert abs(card["mean_log_pi_own_task"]["fit_states"]["value"] - 2.0) < 0.05
+    mx = card["max_abs_pre_tanh_mean"]
+    assert mx["fit_states"] < min(2.5, mx["clone_fit_states"])  # soft-limited (L = 2)
+    actor, card2 = load_policy(tmp_path / "out.safetensors")
+    assert card2["built_from"]["sha256"] == sha256_file(tmp_path / "clone.safetensors")
