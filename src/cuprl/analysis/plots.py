@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -65,7 +66,9 @@ def selection_fractions(run_dirs: list[Path]) -> tuple[np.ndarray, dict[str, np.
         for key in {k for r in rows for k in r if k.startswith("cup/select/")}:
             per[key[len("cup/select/"):]].append([r.get(key, np.nan) for r in rows][: len(steps)])
     n = min((len(v) for vals in per.values() for v in vals), default=0)
-    return np.array(steps[:n]), {k: np.nanmean([v[:n] for v in vals], axis=0) for k, vals in per.items()}
+    with warnings.catch_warnings():  # an evaluation before any selection was logged is NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.array(steps[:n]), {k: np.nanmean([v[:n] for v in vals], axis=0) for k, vals in per.items()}
 
 
 def plot_selection(run_dirs: list[Path], path: Path, title: str = "") -> Path:
