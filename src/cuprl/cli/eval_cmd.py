@@ -54,7 +54,6 @@ def run(args: argparse.Namespace) -> int:
 
 def check_video_target(path: Path) -> None:
     """A .mp4/.gif path whose folder exists (or can be made) and is writable."""
-    import tempfile
 
     from cuprl.errors import CuprlError
 
@@ -62,16 +61,9 @@ def check_video_target(path: Path) -> None:
         raise CuprlError(f"--video must end in .mp4 or .gif, got {path.name}")
     if path.is_dir():
         raise CuprlError(f"--video {path} is a directory; give a file name ending in .mp4 or .gif")
-    folder = path.parent
-    while not folder.exists():
-        folder = folder.parent
-    if not folder.is_dir():
-        raise CuprlError(f"--video {path}: {folder} is a file, not a directory")
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as e:
-        raise CuprlError(f"--video {path}: cannot write in {folder} ({e.strerror})") from None
+    from cuprl.training.rundir import check_writable_folder
+
+    check_writable_folder(path.parent, f"--video {path}")
 
 
 def check_rendering(task: str) -> None:

@@ -235,21 +235,26 @@ def _show(value: Any) -> str:
     return str(value)
 
 
-def _check_writable(d: Path) -> None:
-    """`d` (or, when it does not exist yet, the folder it would be made in) is a writable folder."""
-    if d.exists() and not d.is_dir():
-        raise CuprlError(f"--run-dir {d} exists and is not a directory; choose another --run-dir")
-    probe = d
+def check_writable_folder(path: Path, what: str, hint: str = "") -> None:
+    """The folder `path` is in, or would be made in (its nearest existing ancestor), is a writable
+    directory; else a one-line CuprlError naming `what` (e.g. "--run-dir runs/x"), with `hint` appended."""
+    probe = Path(path)
     while not probe.exists():
         probe = probe.parent
     if not probe.is_dir():
-        raise CuprlError(f"--run-dir {d}: {probe} is a file, not a directory; choose another --run-dir")
+        raise CuprlError(f"{what}: {probe} is a file, not a directory{hint}")
     try:
         with tempfile.TemporaryFile(dir=probe):
             pass
     except OSError as e:
-        raise CuprlError(f"--run-dir {d}: cannot write in {probe} ({e.strerror}); choose a writable --run-dir") \
-            from None
+        raise CuprlError(f"{what}: cannot write in {probe} ({e.strerror}){hint}") from None
+
+
+def _check_writable(d: Path) -> None:
+    """`d` (or, when it does not exist yet, the folder it would be made in) is a writable folder."""
+    if d.exists() and not d.is_dir():
+        raise CuprlError(f"--run-dir {d} exists and is not a directory; choose another --run-dir")
+    check_writable_folder(d, f"--run-dir {d}", "; choose a writable --run-dir")
 
 
 def _remove_stale_temp_files(d: Path) -> None:
