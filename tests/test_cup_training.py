@@ -60,3 +60,20 @@ def test_analyze_ea_writes_csv_and_png(tmp_path):
     assert len(rows) == 50 and {"step", "value", "ea/random1", "ea/random2"} <= set(rows[0])
     csv_path, png_path = write_ea(rows, tmp_path / "out")
     assert csv_path.stat().st_size > 0 and png_path.stat().st_size > 0
+
+
+def test_progress_lines_before_and_after_kl_start(tmp_path, capsys):
+    """With progress on, an evaluation before kl_start (selection previewed, no KL yet) and one after
+    both print their line (a row without cup/kl once crashed the progress printer)."""
+    train(cup_cfg(tmp_path / "p", progress=True, eval_every=250, cup=CUPConfig(kl_start=600)), [GoToGoalSource()])
+    err = " ".join(capsys.readouterr().err.split())  # the console may wrap long lines
+    assert "(KL not started)" in err and " KL 0." in err.split("(KL not started)")[-1], err
+
+
+def test_progress_eta_uses_the_learning_phase_rate_only():
+    from cuprl.training.progress import Progress
+
+    p = Progress(cup_cfg("unused", steps=10_000, random_steps=1_000), "unused")
+    assert p.eta(500, 0.0) == "after the random phase"
+    assert p.eta(1_000, 10.0) == "-"  # learning starts: no rate yet
+    assert p.eta(2_000, 110.0) == "13:20"  # 1000 steps in 100 s; 8000 left at 10 steps/s = 800 s

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
 from rich.progress import Progress as RichProgress
 
 from cuprl.config import TrainConfig
@@ -17,10 +18,11 @@ from cuprl.config import TrainConfig
 class Progress:
     def __init__(self, cfg: TrainConfig, run_dir: Path, start: int = 0):
         self.cfg, self.run_dir, self.start = cfg, run_dir, start
-        self.console = Console(stderr=True)
+        self.console = Console(stderr=True, soft_wrap=True)  # a log line is one line, however long
         self.enabled = cfg.progress
         self._bar: RichProgress | None = None
         self._last = start
+        self._learning_start: tuple[int, float] | None = None  # (step, time) when updates began
 
     def __enter__(self) -> Progress:
         if self.enabled:
@@ -30,13 +32,13 @@ class Progress:
                 MofNCompleteColumn(),
                 TextColumn("{task.fields[sps]} steps/s"),
                 TextColumn("success {task.fields[success]}"),
-                TimeRemainingColumn(),
+                TextColumn("ETA {task.fields[eta]}"),
                 console=self.console,
                 disable=not self.console.is_terminal,
             )
             self._bar.__enter__()
             self._task = self._bar.add_task("train", total=self.cfg.steps, completed=self.start,
-                                            sps="-", success="-")
+                                            sps="-", success="-", eta="-")
             if not self.console.is_terminal:
                 self.console.print(f"training {self.cfg.algo} on {self.cfg.task} (seed {self.cfg.seed}) "
                                    f"for {self.cfg.steps} steps -> {self.run_dir}", highlight=False)
@@ -48,7 +50,22 @@ class Progress:
         self._last = step
         speed = self._bar.tasks[0].speed
         self._bar.update(self._task, completed=step, sps=f"{speed:.0f}" if speed else "-",
-                         success="-" if success is None or math.isnan(success) else f"{success:.2f}")
+                         success="-" if success is None or math.isnan(success) else f"{success:.2f}",
+                         eta=self.eta(step, time.monotonic()))
+
+    def eta(self, step: int, now: float) -> str:
+        """Time left at the learning phase's own rate: the uniform-random phase runs many times faster
+        (no updates), so a rate that includes it promises far too little; during it there is no ETA."""
+        if step < self.cfg.random_steps:
+            return "after the random phase"
+        if self._learning_start is None:
+            self._learning_start = (step, now)
+            return "-"
+        s0, t0 = self._learning_start
+        if step <= s0 or now <= t0:
+            return "-"
+        left = (self.cfg.steps - step) / ((step - s0) / (now - t0))
+        return f"{int(left // 60)}:{int(left % 60):02d}"
 
     def log_row(self, row: dict) -> None:
         if not self.enabled:
@@ -56,7 +73,8 @@ class Progress:
         extra = ""
         if "cup/ea" in row:
             sel = ", ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in row.items() if k.startswith("cup/select/"))
-            extra = f" | EA {row['cup/ea']:.3g} weight {row['cup/weight']:.3g} KL {row['cup/kl']:.3g} | {sel}"
+            kl = f" KL {row['cup/kl']:.3g}" if "cup/kl" in row else " (KL not started)"
+            extra = f" | EA {row['cup/ea']:.3g} weight {row['cup/weight']:.3g}{kl} | {sel}"
         success = row["eval/success_rate"]
         # envs without a success flag (Pendulum-v1, ...) report NaN: show what they have, the return
         shown = f"success {success:.2f}  " if not math.isnan(success) else ""
