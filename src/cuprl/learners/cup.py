@@ -24,7 +24,7 @@ import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.learners.sac import SACLearner
-from cuprl.policies.networks import LOG_SQRT_2PI, tanh_log_det
+from cuprl.policies.networks import LOG_SQRT_2PI, sample_tanh_gaussian, tanh_log_det
 from cuprl.sources.base import SourcePolicy
 
 TARGET = "target"
@@ -215,24 +215,18 @@ class CUPLearner(SACLearner):
     ) -> torch.Tensor:
         """Guided exploration (`cup.guided_exploration` = P > 0, not in the paper): each env copy acts
         with a sample of the guidance policy with probability P (one uniform of `rng` per copy, drawn
-        after the policy's sample), else with the policy's sample."""
-        action = self.act(obs)
+        after the policy's sample), else with the policy's sample. One actor forward serves both."""
+        mean, log_std = self.actor(obs)
+        action, _ = sample_tanh_gaussian(mean, log_std)  # what `act(obs)` draws
         p = self.cup.guided_exploration
         if p <= 0:
             return action
         guided = torch.as_tensor(rng.random(obs.shape[0]) < p, device=self.device)
         if not guided.any():
             return action
-        g = self.guided_action(obs, extras["source_mean"], extras["source_log_std"])
-        return torch.where(guided[:, None], g, action)
-
-    @torch.no_grad()
-    def guided_action(self, obs: torch.Tensor, source_mean: torch.Tensor, source_log_std: torch.Tensor) -> torch.Tensor:
-        """A sample of the guidance policy at `obs` (for guided exploration)."""
-        mean, log_std = self.actor(obs)
-        g = self.guidance(obs, source_mean, source_log_std, mean, log_std)
-        return torch.tanh(g["mean"] + g["log_std"].exp() * torch.randn_like(g["mean"]))
-
+        g = self.guidance(obs, extras["source_mean"], extras["source_log_std"], mean, log_std)
+        return torch.where(guided[:, None], torch.tanh(g["mean"] + g["log_std"].exp() * torch.randn_like(g["mean"])),
+                           action)
 
 def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> CUPLearner:
     """The registry's factory (cuprl.registry)."""
