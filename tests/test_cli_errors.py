@@ -67,6 +67,7 @@ BAD_NEW_RUN = [
     (["--cup.beta1", "nan"], "--cup.beta1 must be a finite number"),
     (["--cup.beta1", "-30"], "--cup.beta1 must be a finite number >= 0"),
     (["--cup.beta2", "inf"], "--cup.beta2 must be a finite number"),
+    (["--cup.preview-every", "-1"], "--cup.preview-every must be an integer >= 0"),
     (["--sac.gamma", "2"], "--sac.gamma must be in [0, 1]"),
     (["--sac.tau", "nan"], "--sac.tau must be a finite number"),
     (["--sac.log-std-min", "3", "--sac.log-std-max", "2"], "--sac.log-std-min (3.0) must be below --sac.log-std-max"),

@@ -153,6 +153,7 @@ def validate_train_config(cfg: Any) -> None:
             raise CuprlError(f"--cup.{name} must be a finite number >= 0, got {getattr(cup, name)}")
     check_positive_int("cup.num_samples", cup.num_samples)
     check_positive_int("cup.kl_start", cup.kl_start, minimum=0)
+    check_positive_int("cup.preview_every", cup.preview_every, minimum=0)
     check_range("cup.guided_exploration", cup.guided_exploration, 0.0, 1.0)
     if cfg.source_mean_limit is not None:
         check_rate("source_mean_limit", cfg.source_mean_limit)
