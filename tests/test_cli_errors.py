@@ -278,3 +278,52 @@ def test_experiment_dry_run_estimates_time(tmp_path, capsys):
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("estimated time: ~") and "core-hours" in last and "with 2 at once" in last
     assert not (tmp_path / "x").exists()
+
+
+# every other command: (argv, text the one-line message must contain); each is refused before any work,
+# so none of them makes a folder (the outputs named point into tmp_path, checked to stay absent)
+BAD_OTHER = [
+    ([], "`cuprl` needs a command: train, eval"),
+    (["trian"], "did you mean train?"),
+    (["sources"], "`cuprl sources` needs a command: list, show, make"),
+    (["sources", "lst"], "did you mean list?"),
+    (["tasks", "extra"], "Unrecognized options: extra"),
+    (["eval"], "missing RUN_DIR"),
+    (["eval", "{tmp}/run", "--episodes", "0"], "--episodes must be a positive integer, got 0"),
+    (["eval", "{tmp}/run", "--episodez", "3"], "did you mean --episodes?"),
+    (["eval", "{tmp}/run", "--seed", "-1"], "--seed must be an integer in [0, 2^63 - 1]"),
+    (["eval", "{tmp}/run", "--video", "{tmp}/out/v.avi"], "--video must end in .mp4 or .gif"),
+    (["analyze-ea", "{tmp}/run", "--samples", "0", "--out", "{tmp}/out"], "--samples must be a positive integer"),
+    (["report", "{tmp}/run"], "missing --out REPORT_DIR"),
+    (["report", "--out", "{tmp}/out"], "name one or more run directories"),
+    (["report", "{tmp}/run", "--out", "{tmp}/out", "--reps", "0"], "--reps must be a positive integer, got 0"),
+    (["experiment", "--out", "{tmp}/out"], "name an experiment (cuprl experiment --list shows them)"),
+    (["experiment", "main", "--out", "{tmp}/out", "--workers", "0"], "--workers must be a positive integer"),
+    (["experiment", "main", "--out", "{tmp}/out", "--seeds", "-2"], "--seeds must be a positive integer"),
+    (["experiment", "main", "--out", "{tmp}/out", "--gpus-per-run", "1"], "--gpus-per-run needs --device cuda"),
+    (["experiment", "main", "--out", "{tmp}/out", "--backend", "slurm"], "--backend"),
+    (["demo", "--out", "{tmp}/out", "--steps", "0"], "--steps must be a positive integer, got 0"),
+    (["demo", "--out", "{tmp}/out", "--seed-start", "-1"], "--seed-start must be an integer in [0, 2^63 - 1]"),
+    (["demo", "--out", "{tmp}/out", "--guided-exploration", "2"], "--guided-exploration must be in [0, 1], got 2"),
+    (["demo", "--out", "{tmp}/out", "--init-temperature", "0"], "--init-temperature must be a finite number > 0"),
+    (["demo", "--out", "{tmp}/out", "--device", "foo"], "--device 'foo' is not a torch device"),
+    (["demo", "--out", "{tmp}/out", "--preset", "huge"], "--preset"),
+    (["sources", "list", "--zoo-dir", "{tmp}/out"], "--zoo-dir {tmp}/out is not a folder"),
+    (["sources", "show"], "missing SPEC"),
+    (["sources", "make"], "missing TASK"),
+    (["sources", "make", "push-v3", "--out", "{tmp}/out", "--rounds", "-1"], "--rounds must be an integer >= 0"),
+    (["sources", "make", "push-v3", "--out", "{tmp}/out", "--lr", "0"], "--lr must be a finite number > 0, got 0"),
+    (["sources", "make", "push-v3", "--out", "{tmp}/out", "--expert-noise", "nan"],
+     "--expert-noise must be a finite number >= 0"),
+    (["sources", "make", "push-v3", "--out", "{tmp}/out", "--num-envs", "0"], "--num-envs must be a positive integer"),
+    (["sources", "make", "push-v3", "--out", "{tmp}/out", "--seed", "-3"], "--seed must be an integer in [0,"),
+]
+
+
+@pytest.mark.parametrize("argv,expected", BAD_OTHER, ids=[" ".join(a) or "(none)" for a, _ in BAD_OTHER])
+def test_other_commands_refuse_bad_options_in_one_line(argv, expected, tmp_path, capsys):
+    def fill(s: str) -> str:
+        return s.replace("{tmp}", str(tmp_path))
+
+    refused([fill(a) for a in argv], capsys, fill(expected))
+    assert not (tmp_path / "out").exists()

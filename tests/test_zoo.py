@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import shutil
@@ -26,15 +25,10 @@ CARD_KEYS = ("name", "task", "made_by", "command", "training", "eval", "versions
 MAX_BYTES = 2 * 1024 * 1024
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cuprl")
-    sources_cmd.register(parser.add_subparsers(dest="command", required=True))
-    return parser
-
-
 def _run(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    return args.func(args)
+    """`cuprl ARGV` for a `sources` command, in this process, with its CuprlError raised (not printed)."""
+    assert argv[0] == "sources"
+    return sources_cmd.main(argv[1:])
 
 
 @pytest.mark.parametrize("task", ZOO_TASKS)
@@ -75,10 +69,10 @@ def test_card_command_reproduces_the_card_config():
     card = read_card(ZOO_DIR / "push-v3.json")
     argv = shlex.split(card["command"])
     assert argv[:3] == ["cuprl", "sources", "make"]
-    args = _parser().parse_args(argv[1:])
+    args = sources_cmd.parse_make(argv[3:])
     assert args.task == "push-v3" and args.seed == card["training"]["seed"]
     for f in fields(ZooConfig):
-        assert getattr(args, f.name) == card["training"][f.name], f.name
+        assert getattr(args.knobs, f.name) == card["training"][f.name], f.name
 
 
 def test_list_zoo_has_every_task():

@@ -22,17 +22,25 @@ class SACConfig:
     hidden: tuple[int, ...] = (256, 256)
     """hidden layer widths of actor and critics"""
     batch_size: int = 256
+    """transitions per gradient step"""
     actor_lr: float = 3e-4
+    """Adam learning rate of the actor"""
     critic_lr: float = 3e-4
+    """Adam learning rate of the two critics"""
     alpha_lr: float = 3e-4
+    """Adam learning rate of the temperature"""
     gamma: float = 0.99
+    """discount factor"""
     tau: float = 0.005
     """target network Polyak rate"""
     init_temperature: float = 1.0
+    """initial entropy temperature alpha"""
     target_entropy: float | None = None
     """None means -|A| (the SAC default the paper uses)"""
     log_std_min: float = -20.0
+    """lower clamp of the actor's pre-tanh log-std"""
     log_std_max: float = 2.0
+    """upper clamp of the actor's pre-tanh log-std"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16 runs network forward/backward under torch.autocast (AMX on recent Xeons); losses stay fp32"""
 
@@ -62,7 +70,7 @@ class CUPConfig:
     """log pi in Eq. (7)'s score: tanh = exact tanh-Gaussian (the paper); gaussian = pre-tanh density without
     the tanh term, as the authors' code scores sources (docs/design.md)"""
     preview_every: int = 100
-    """before kl_start, score every N-th update's batch for the logged selection columns only (0: never);
+    """before --cup.kl-start, score every N-th update's batch for the logged selection columns only (0: never);
     its own noise, so training is identical whatever N is"""
 
 
@@ -168,13 +176,17 @@ class MAMBAConfig:
     ppo_epochs: int = 10
     """passes over each batch; 1 epoch with minibatch >= batch is one vanilla policy-gradient step"""
     minibatch: int = 500
+    """transitions per PPO minibatch"""
     clip: float = 0.2
     """PPO ratio clip epsilon"""
     normalize_advantage: bool = True
+    """standardise the advantages of each batch"""
     value_lr: float = 1e-3
+    """Adam learning rate of the sources' value functions V_k"""
     value_updates: int = 200
     """minibatch gradient steps per V_k per iteration, on that source's roll-out buffer"""
     value_batch: int = 256
+    """states per V_k gradient step"""
     value_buffer_steps: int = 50_000
     """roll-out states kept per source for its V_k (code: the last 100 iterations' roll-outs)"""
 

@@ -1,6 +1,8 @@
 """Every check of a TrainConfig's values in one place: `validate_train_config(cfg)` raises one-line
 CuprlErrors naming the option, the value and what is accepted; `config_warnings(cfg)` lists settings
 that run but probably do not do what the user meant (e.g. --steps within the random-action phase).
+The `check_*` helpers word every such message the same way for every command: the `validate()` of
+each cuprl.cli command's options (and ZooConfig's) use them too.
 
 Called by both trainers (cuprl.training.loop.validate_config) before the run directory is touched.
 Imports no torch at module level, so the CLI can validate before paying for torch.
@@ -39,6 +41,18 @@ def check_positive_int(name: str, value: Any, minimum: int = 1) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
         raise CuprlError(f"{flag(name)} must be {what}, got {value}")
+
+
+def check_seed(name: str, value: Any) -> None:
+    """A seed: numpy and torch take integers in [0, 2^63 - 1]."""
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= MAX_SEED:
+        raise CuprlError(f"{flag(name)} must be an integer in [0, 2^63 - 1], got {value}")
+
+
+def check_nonnegative(name: str, value: Any) -> None:
+    """A finite number >= 0 (a noise std, a weight)."""
+    if not _num(value) or not math.isfinite(value) or value < 0:
+        raise CuprlError(f"{flag(name)} must be a finite number >= 0, got {value}")
 
 
 def check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
@@ -114,8 +128,7 @@ def _all_floats_finite(cfg: Any, prefix: str = "") -> None:
 
 def validate_train_config(cfg: Any) -> None:
     """One-line CuprlError for the first value of `cfg` (a TrainConfig) no run can use."""
-    if not isinstance(cfg.seed, int) or not 0 <= cfg.seed <= MAX_SEED:
-        raise CuprlError(f"--seed must be an integer in [0, 2^63 - 1], got {cfg.seed}")
+    check_seed("seed", cfg.seed)
     for name in ("steps", "num_envs", "eval_every", "eval_episodes", "buffer_size"):
         check_positive_int(name, getattr(cfg, name))
     for name in ("updates_per_iteration", "random_steps"):
@@ -148,9 +161,7 @@ def validate_train_config(cfg: Any) -> None:
 
     cup = cfg.cup
     for name in ("beta1", "beta2"):
-        check_finite(f"cup.{name}", getattr(cup, name))
-        if getattr(cup, name) < 0:
-            raise CuprlError(f"--cup.{name} must be a finite number >= 0, got {getattr(cup, name)}")
+        check_nonnegative(f"cup.{name}", getattr(cup, name))
     check_positive_int("cup.num_samples", cup.num_samples)
     check_positive_int("cup.kl_start", cup.kl_start, minimum=0)
     check_positive_int("cup.preview_every", cup.preview_every, minimum=0)

@@ -2,25 +2,42 @@
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+from tyro.conf import Positional
+
+from cuprl.cli.common import hint, parse
+from cuprl.validation import check_positive_int, check_seed
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "analyze-ea",
-        help="record each source's expected advantage over the target along an episode (CSV + PNG)",
-        description="Runs one deterministic evaluation episode of a CUP run's latest checkpoint and records, per "
-        "step, score(source) - score(target) of Eq. (7) for every source (the paper's Fig. 'eval').",
-    )
-    p.add_argument("run_dir", type=Path, help="a CUP run directory")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: RUN_DIR/analysis)")
-    p.add_argument("--seed", type=int, default=None, help="episode seed (default: the run's evaluation seed)")
-    p.add_argument("--samples", type=int, default=32, help="actions sampled per candidate (default 32)")
-    p.set_defaults(func=run)
+@dataclass(frozen=True)
+class AnalyzeArgs:
+    """Run one deterministic evaluation episode of a CUP run's latest checkpoint and record, per step,
+    score(source) - score(target) of Eq. (7) for every source (the paper's Fig. "eval"): a CSV and a PNG."""
+
+    run_dir: Annotated[Positional[Path], hint(metavar="RUN_DIR")]
+    """a CUP run directory"""
+    out: Annotated[Path | None, hint("RUN_DIR/analysis", "DIR")] = None
+    """output folder"""
+    seed: Annotated[int | None, hint("the run's evaluation seed", "INT")] = None
+    """episode seed"""
+    samples: int = 32
+    """actions sampled per candidate to estimate its expected soft Q"""
+
+    def validate(self) -> None:
+        if self.seed is not None:
+            check_seed("seed", self.seed)
+        check_positive_int("samples", self.samples)
 
 
-def run(args: argparse.Namespace) -> int:
+def main(argv: Sequence[str]) -> int:
+    return run(parse(AnalyzeArgs, argv, "cuprl analyze-ea"))
+
+
+def run(args: AnalyzeArgs) -> int:
     from cuprl.analysis.expected_advantage import ea_along_episode, write_ea
 
     rows = ea_along_episode(args.run_dir, args.seed, args.samples)

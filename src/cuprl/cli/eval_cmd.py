@@ -2,32 +2,49 @@
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+from tyro.conf import Positional
+
+from cuprl.cli.common import hint, parse
+from cuprl.validation import check_positive_int, check_seed
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "eval",
-        help="evaluate a run's exported policy (deterministic actions), optionally record a video",
-        description="Evaluate RUN_DIR's policy.safetensors on the run's task with fresh goals: success rate "
-        "(info['success'] at any step) and mean return over N episodes.",
-    )
-    p.add_argument("run_dir", type=Path, help="a cuprl run directory (with policy.safetensors + policy.json)")
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
-    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's seed)")
-    p.add_argument("--video", type=Path, default=None, help="also record one episode to FILE.mp4 or FILE.gif")
-    p.set_defaults(func=run)
+@dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate RUN_DIR's exported policy (policy.safetensors) on the run's task with fresh goals and
+    deterministic actions: success rate (info['success'] at any step) and mean return over the episodes;
+    optionally record one more episode as a video."""
+
+    run_dir: Annotated[Positional[Path], hint(metavar="RUN_DIR")]
+    """a cuprl run directory (with policy.safetensors + policy.json)"""
+    episodes: int = 10
+    """evaluation episodes"""
+    seed: Annotated[int | None, hint("the run's seed", "INT")] = None
+    """evaluation seed"""
+    video: Annotated[Path | None, hint("no video", "FILE")] = None
+    """also record one episode to FILE.mp4 or FILE.gif"""
+
+    def validate(self) -> None:
+        check_positive_int("episodes", self.episodes)
+        if self.seed is not None:
+            check_seed("seed", self.seed)
+        if self.video is not None:
+            check_video_name(self.video)
 
 
-def run(args: argparse.Namespace) -> int:
-    from cuprl.errors import CuprlError
+def main(argv: Sequence[str]) -> int:
+    return run(parse(EvalArgs, argv, "cuprl eval"))
+
+
+def run(args: EvalArgs) -> int:
     from cuprl.policies.export import load_policy, read_card
     from cuprl.training.evaluate import actor_policy, evaluate
     from cuprl.training.rundir import read_config
 
-    if args.episodes <= 0:
-        raise CuprlError(f"--episodes must be positive, got {args.episodes}")
     saved = read_config(args.run_dir)["config"]
     if args.video:  # before the evaluation, not after it
         check_video_target(args.video)
@@ -52,15 +69,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def check_video_target(path: Path) -> None:
-    """A .mp4/.gif path whose folder exists (or can be made) and is writable."""
-
+def check_video_name(path: Path) -> None:
+    """A .mp4/.gif file name, not a directory (no other file-system access: that is check_video_target's)."""
     from cuprl.errors import CuprlError
 
     if path.suffix not in (".mp4", ".gif"):
         raise CuprlError(f"--video must end in .mp4 or .gif, got {path.name}")
     if path.is_dir():
         raise CuprlError(f"--video {path} is a directory; give a file name ending in .mp4 or .gif")
+
+
+def check_video_target(path: Path) -> None:
+    """A .mp4/.gif path whose folder exists (or can be made) and is writable."""
+    check_video_name(path)
     from cuprl.training.rundir import check_writable_folder
 
     check_writable_folder(path.parent, f"--video {path}")

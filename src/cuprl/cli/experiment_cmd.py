@@ -2,48 +2,78 @@
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Annotated, Literal
 
+import tyro
+from tyro.conf import FlagCreatePairsOff, Positional
+
+from cuprl.cli.common import hint, parse
+from cuprl.errors import CuprlError
 from cuprl.registry import METHODS
+from cuprl.validation import check_nonnegative, check_positive_int
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "experiment",
-        help="run one of the paper's experiments (a grid of runs) locally or on Ray; --list shows them",
-        description="Expands a named experiment into runs (task x method x seed) under OUT/NAME/TASK/METHOD/sSEED "
-        "and trains them: locally one spawned process per core (one torch thread each), or as Ray tasks on a "
-        "cluster. Rerunning the same command continues the sweep: finished runs are skipped, interrupted ones "
-        "resume from their checkpoints, failed ones are retried; OUT/NAME/sweep_status.json says which is which. "
-        "Then: cuprl report OUT/NAME --out REPORT_DIR.",
-    )
-    p.add_argument("name", nargs="?", help="experiment name (see --list)")
-    p.add_argument("--list", action="store_true", help="list the experiments, their sizes and what each is")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local: a spawn process pool on this machine (default); ray: one Ray task per run")
-    p.add_argument("--address", default=None,
-                   help="Ray cluster address (e.g. ray://head:10001 or auto); default: start a local Ray instance")
-    p.add_argument("--out", default="experiments", help="sweep root folder (default ./experiments)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="runs at once (local default: the CPU cores; ray default: as many as the cluster fits)")
-    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="hyper-parameter preset (default cpu)")
-    p.add_argument("--steps", type=int, default=None, help="env steps per run (default: the preset's)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per method, 0..N-1 (default 6, as in the paper)")
-    p.add_argument("--tasks", default=None,
-                   help="comma-separated targets replacing the experiment's own (e.g. push-wall-v3,pick-place-wall-v3)")
-    p.add_argument("--methods", default=None,
-                   help="comma-separated method columns to keep (e.g. cup,sac; --dry-run lists them)")
-    p.add_argument("--eval-every", type=int, default=None,
-                   help="env steps between evaluations (default: the preset's)")
-    p.add_argument("--device", default="cpu", help="torch device of every run, e.g. cuda (default cpu)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default=None,
-                   help="network compute precision (default: the preset's, fp32); bf16 = autocast")
-    p.add_argument("--gpus-per-run", type=float, default=None,
-                   help="ray: GPUs each task reserves (default 1 with --device cuda, else 0; 0.25 packs 4 per GPU)")
-    p.add_argument("--no-ea", action="store_true",
-                   help="skip recording sources' expected advantage along an episode when a CUP run finishes")
-    p.add_argument("--dry-run", action="store_true", help="list the runs and what a sweep would do, train nothing")
-    p.set_defaults(func=run)
+@dataclass(frozen=True)
+class ExperimentArgs:
+    """Expand a named experiment into runs (task x method x seed) under OUT/NAME/TASK/METHOD/sSEED and
+    train them: locally one spawned process per core (one torch thread each), or as Ray tasks on a
+    cluster. Rerunning the same command continues the sweep: finished runs are skipped, interrupted ones
+    resume from their checkpoints, failed ones are retried; OUT/NAME/sweep_status.json says which is
+    which. Then: cuprl report OUT/NAME --out REPORT_DIR."""
+
+    name: Annotated[Positional[str | None], hint(metavar="[NAME]", note="(see --list)")] = None
+    """experiment name"""
+    listing: Annotated[bool, tyro.conf.arg(name="list"), FlagCreatePairsOff] = False
+    """list the experiments, their sizes and what each is"""
+    backend: Literal["local", "ray"] = "local"
+    """local: a spawn process pool on this machine; ray: one Ray task per run"""
+    address: Annotated[str | None, hint("start a local Ray instance", "ADDRESS")] = None
+    """Ray cluster address (e.g. ray://head:10001 or auto)"""
+    out: Annotated[str, hint(metavar="DIR")] = "experiments"
+    """sweep root folder"""
+    workers: Annotated[int | None, hint("local: the CPU cores; ray: as many as the cluster fits", "INT")] = None
+    """runs at once"""
+    preset: Literal["cpu", "paper"] = "cpu"
+    """hyper-parameter preset"""
+    steps: Annotated[int | None, hint("the preset's", "INT")] = None
+    """env steps per run"""
+    seeds: Annotated[int | None, hint("6, as in the paper", "INT")] = None
+    """seeds per method, 0..N-1"""
+    tasks: Annotated[str | None, hint("the experiment's own", "TASKS")] = None
+    """comma-separated targets replacing the experiment's (e.g. push-wall-v3,pick-place-wall-v3)"""
+    methods: Annotated[str | None, hint("all of the experiment's", "METHODS")] = None
+    """comma-separated method columns to keep (e.g. cup,sac; --dry-run lists them)"""
+    eval_every: Annotated[int | None, hint("the preset's", "INT")] = None
+    """env steps between evaluations"""
+    device: str = "cpu"
+    """torch device of every run, e.g. cuda"""
+    precision: Annotated[Literal["fp32", "bf16"] | None, hint("the preset's, fp32", "{fp32,bf16}")] = None
+    """network compute precision; bf16 = autocast"""
+    gpus_per_run: Annotated[float | None, hint("1 with --device cuda, else 0", "FLOAT")] = None
+    """ray: GPUs each task reserves (0.25 packs 4 per GPU)"""
+    ea: bool = True
+    """record sources' expected advantage along an episode when a CUP run finishes (--no-ea skips it)"""
+    dry_run: Annotated[bool, FlagCreatePairsOff] = False
+    """list the runs and what a sweep would do, train nothing"""
+
+    def validate(self) -> None:
+        for name in ("workers", "steps", "seeds", "eval_every"):
+            if getattr(self, name) is not None:
+                check_positive_int(name, getattr(self, name))
+        if self.gpus_per_run is not None:
+            check_nonnegative("gpus_per_run", self.gpus_per_run)
+        if self.listing:
+            return  # the list ignores every other option
+        if not self.name:
+            raise CuprlError("name an experiment (cuprl experiment --list shows them)")
+        if not self.dry_run and self.gpus_per_run and not self.device.startswith("cuda"):
+            raise CuprlError("--gpus-per-run needs --device cuda")
+
+
+def main(argv: Sequence[str]) -> int:
+    return run(parse(ExperimentArgs, argv, "cuprl experiment"))
 
 
 # env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2), and each method's
@@ -86,13 +116,12 @@ def _split(value: str | None) -> list[str] | None:
     return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: ExperimentArgs) -> int:
     from rich.console import Console
 
-    from cuprl.errors import CuprlError
     from cuprl.experiments.grid import DEFAULT_SEEDS, describe, expand
 
-    if args.list:
+    if args.listing:
         seeds = args.seeds or DEFAULT_SEEDS
         rows = describe(seeds)
         width = max(len(n) for n, _, _ in rows)
@@ -100,10 +129,6 @@ def run(args: argparse.Namespace) -> int:
         for name, size, text in rows:
             print(f"{name:<{width}}  {size:>4}  {text}")
         return 0
-    if not args.name:
-        raise CuprlError("name an experiment (cuprl experiment --list shows them)")
-    if args.workers is not None and args.workers <= 0:
-        raise CuprlError(f"--workers must be positive, got {args.workers}")
     runs = expand(args.name, out=args.out, preset_name=args.preset, steps=args.steps, seeds=args.seeds,
                   device=args.device, precision=args.precision, tasks=_split(args.tasks),
                   methods=_split(args.methods), eval_every=args.eval_every)
@@ -124,8 +149,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.name}: {len(runs)} runs ({', '.join(f'{v} {k}' for k, v in sorted(counts.items()))})")
         print(estimate_line(plan(runs), args.workers))
         return 0
-    if not args.device.startswith("cuda") and args.gpus_per_run:
-        raise CuprlError("--gpus-per-run needs --device cuda")
     from cuprl.experiments.sweep import run_sweep
 
     console = Console(stderr=True, soft_wrap=True)

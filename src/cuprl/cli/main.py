@@ -1,4 +1,5 @@
-"""`cuprl` entry point: one sub-command per module in cuprl.cli, each registering its own parser.
+"""`cuprl` entry point: a table of sub-commands (cuprl.cli.common.Group), each parsed by tyro from its own
+frozen dataclass in its cuprl.cli module, which is imported only when that command runs.
 
 Every user-fixable problem surfaces as a CuprlError (or an OSError: full disk, read-only folder) and
 is printed as one line with exit code 2, never a traceback.
@@ -6,50 +7,49 @@ is printed as one line with exit code 2, never a traceback.
 
 from __future__ import annotations
 
-import argparse
 import sys
+from collections.abc import Callable, Sequence
 
+from cuprl.cli.common import Command, Group
 from cuprl.errors import CuprlError
 
-
-def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    """The parser; `argv` (when given) lets it skip the parts a command does not need (torch imports)."""
-    from cuprl.cli import analyze_cmd, demo_cmd, eval_cmd, experiment_cmd, report_cmd, sources_cmd, train_cmd
-
-    parser = argparse.ArgumentParser(
-        prog="cuprl",
-        description="CUP (Critic-Guided Policy Reuse) and SAC on Meta-World v3 and Gymnasium tasks.",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in (train_cmd, eval_cmd, analyze_cmd, demo_cmd, experiment_cmd, report_cmd):
-        module.register(sub)
-    sources_cmd.register(sub, make_knobs=argv is None or argv[:2] == ["sources", "make"])
-    tasks = sub.add_parser("tasks", help="list the Meta-World v3 task names")
-    tasks.set_defaults(func=_list_tasks)
-    return parser
-
-
-def _list_tasks(args: argparse.Namespace) -> int:
-    from cuprl.envs import list_metaworld_tasks
-
-    print("\n".join(list_metaworld_tasks()))
-    return 0
+CLI = Group(
+    prog="cuprl",
+    description="CUP (Critic-Guided Policy Reuse) and SAC on Meta-World v3 and Gymnasium tasks.",
+    commands=(
+        Command("train", "train one run of SAC, CUP or a baseline", "cuprl.cli.train_cmd:main"),
+        Command("eval", "evaluate a run's exported policy; optionally record a video", "cuprl.cli.eval_cmd:main"),
+        Command("analyze-ea", "each source's expected advantage along an episode (CSV + PNG)",
+                "cuprl.cli.analyze_cmd:main"),
+        Command("demo", "CUP vs SAC on Meta-World with zoo sources: report and verdict", "cuprl.cli.demo_cmd:main"),
+        Command("experiment", "run one of the paper's experiments (a grid of runs), local or Ray",
+                "cuprl.cli.experiment_cmd:main"),
+        Command("report", "figures and statistics (bootstrap CIs, IQM) from run directories",
+                "cuprl.cli.report_cmd:main"),
+        Command("sources", "list, show or make source policies (the zoo)", "cuprl.cli.sources_cmd:main"),
+        Command("tasks", "list the Meta-World v3 task names", "cuprl.cli.tasks_cmd:main"),
+    ),
+)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    # `train` hands its own options to tyro, which parses the dataclass config.
-    if argv and argv[0] == "train":
-        from cuprl.cli import train_cmd
-
-        return _guard(lambda: train_cmd.main(argv[1:]))
-    args = build_parser(argv).parse_args(argv)
-    return _guard(lambda: args.func(args))
+def build_parser(argv: Sequence[str] | None = None) -> Group:
+    """The `cuprl` command table (`.format_help()` is `cuprl --help`). `argv` is accepted and unused: the
+    table imports no command module, whatever the command line."""
+    return CLI
 
 
-def _guard(fn) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return _guard(lambda: CLI.main(argv))
+
+
+def _guard(fn: Callable[[], int | None]) -> int:
     try:
         return int(fn() or 0)
+    except SystemExit as e:  # tyro after printing --help (0); anything else is passed on unchanged
+        if e.code in (0, None):
+            return 0
+        raise
     except CuprlError as e:
         print(f"cuprl: error: {e}", file=sys.stderr)
         return 2

@@ -6,32 +6,19 @@ Meta-World scripted expert into a zoo policy (see cuprl.sources.zoo for how and 
 
 from __future__ import annotations
 
-import argparse
 import json
-from dataclasses import fields, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
+import tyro
+from tyro.conf import OmitArgPrefixes, Positional
+
+from cuprl.cli.common import Command, Group, hint, parse
 from cuprl.errors import CuprlError
-
-_KNOB_HELP = {
-    "rounds": "DAgger rounds after the expert round (at most)",
-    "stop_after_perfect": "stop early after this many rounds in a row where the student always succeeded (0: never)",
-    "expert_episodes": "noisy expert episodes in round 0",
-    "episodes_per_round": "student episodes per DAgger round",
-    "expert_noise": "std of the Gaussian noise added to the expert's actions in round 0",
-    "student_noise": "std of the noise on half of the student's episodes",
-    "epochs": "training epochs over the aggregated data after each round",
-    "final_epochs": "epochs of the last training pass",
-    "batch_size": "minibatch size",
-    "lr": "Adam learning rate (cosine-decayed within each training pass)",
-    "std_floor": "lowest pre-tanh std the policy may report",
-    "rel_scale": "> 0 adds relative-position input features in units of this many metres (0: off)",
-    "post_success_steps": "collection episodes end this many steps after the first success",
-    "eval_episodes": "fresh-goal 500-step episodes of the final evaluation",
-    "num_envs": "env copies stepped in lockstep",
-}
-
-
+from cuprl.sources.zoo import ZooConfig, default_config
+from cuprl.validation import check_seed
 
 
 def _spec_help() -> str:
@@ -46,63 +33,94 @@ def _spec_help() -> str:
 
 SPEC_HELP = _spec_help()
 
-
-def register(subparsers: argparse._SubParsersAction, make_knobs: bool = True) -> None:
-    """Add `cuprl sources {list,show,make}`; `make`'s knobs only with make_knobs (they import torch)."""
-    p = subparsers.add_parser(
-        "sources",
-        help="list, show or make source policies (the zoo)",
-        description="Source policies CUP can reuse: the zoo shipped with cuprl (zoo:TASK), Meta-World's "
-        "scripted experts (scripted:TASK[:STD]), random networks (random[:SEED]) or exported policies.",
-    )
-    sub = p.add_subparsers(dest="sources_command", metavar="ACTION", required=True)
-
-    ls = sub.add_parser(
-        "list",
-        help="table of the zoo's policies: name, task, success, size, provenance",
-        description="List the zoo's policies with the success rate measured when each was made.",
-    )
-    ls.add_argument("--zoo-dir", type=Path, default=None, help="read this folder instead of the package zoo")
-    ls.set_defaults(func=_list)
-
-    show = sub.add_parser(
-        "show",
-        help="print a source's card (zoo:TASK or a policy path) or describe scripted:/random sources",
-        description=f"Print the JSON card of a policy. SPEC is {SPEC_HELP}.",
-    )
-    show.add_argument("spec", metavar="SPEC", help=SPEC_HELP)
-    show.set_defaults(func=_show)
-
-    make = sub.add_parser(
-        "make",
-        help="distil Meta-World's scripted expert for TASK into a zoo policy",
-        description="Distil TASK's scripted expert into a tanh-Gaussian MLP (behaviour cloning with DAgger "
-        "noise injection), evaluate it over fresh-goal episodes and write TASK.safetensors + TASK.json. "
-        "Knobs left out take the task's tuned defaults (shown in brackets for the generic default).",
-    )
-    make.add_argument("task", metavar="TASK", help="a Meta-World v3 task, e.g. push-v3 (see `cuprl tasks`)")
-    make.add_argument("--out", type=Path, default=None, help="output folder (default: the package zoo)")
-    make.add_argument("--seed", type=int, default=0, help="seed of envs, noise and training (default 0)")
-    if not make_knobs:  # `cuprl --help` and other commands: no torch import for the knobs' defaults
-        make.set_defaults(func=_make)
-        return
-    from cuprl.sources.zoo import ZooConfig
-
-    base = ZooConfig()
-    for f in fields(ZooConfig):
-        default = getattr(base, f.name)
-        make.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            dest=f.name,
-            type=type(default),
-            default=None,
-            metavar=type(default).__name__.upper(),
-            help=f"{_KNOB_HELP.get(f.name, f.name)} [{default}]",
-        )
-    make.set_defaults(func=_make)
+SOURCES = Group(
+    prog="cuprl sources",
+    description="Source policies CUP can reuse: the zoo shipped with cuprl (zoo:TASK, zoo-sac:TASK), Meta-World's "
+    "scripted experts (scripted:TASK[:STD]), random networks (random[:SEED]) or exported policies.",
+    commands=(
+        Command("list", "table of the zoo's policies: name, success, size, provenance",
+                "cuprl.cli.sources_cmd:list_main"),
+        Command("show", "print a policy's card, or describe a scripted:/random source",
+                "cuprl.cli.sources_cmd:show_main"),
+        Command("make", "distil Meta-World's scripted expert for TASK into a zoo policy",
+                "cuprl.cli.sources_cmd:make_main"),
+    ),
+)
 
 
-def _list(args: argparse.Namespace) -> int:
+def main(argv: Sequence[str]) -> int:
+    return SOURCES.main(argv)
+
+
+@dataclass(frozen=True)
+class ListArgs:
+    """List the zoo's policies with the success rate measured when each was made."""
+
+    zoo_dir: Annotated[Path | None, hint("the package zoo", "DIR")] = None
+    """zoo folder to list"""
+
+    def validate(self) -> None:
+        if self.zoo_dir is not None and not self.zoo_dir.is_dir():
+            raise CuprlError(f"--zoo-dir {self.zoo_dir} is not a folder")
+
+
+@dataclass(frozen=True)
+class ShowArgs:
+    """Print the JSON card of a policy (zoo:TASK, zoo-sac:TASK, a policy file or a run directory), or
+    describe a scripted:TASK[:STD] or random[:SEED] source."""
+
+    spec: Annotated[Positional[str], tyro.conf.arg(metavar="SPEC", help=SPEC_HELP)]
+
+    def validate(self) -> None:
+        if not self.spec.strip():
+            raise CuprlError(f"SPEC is empty; expected {SPEC_HELP}")
+
+
+@dataclass(frozen=True)
+class MakeArgs:
+    """Distil TASK's scripted expert into a tanh-Gaussian MLP (behaviour cloning with DAgger noise
+    injection), evaluate it over fresh-goal episodes and write TASK.safetensors + TASK.json. Knobs left
+    out take the task's tuned defaults (cuprl.sources.zoo.TASK_DEFAULTS; shown are the generic ones)."""
+
+    task: Annotated[Positional[str], hint(metavar="TASK")]
+    """a Meta-World v3 task, e.g. push-v3 (see `cuprl tasks`)"""
+    out: Annotated[Path | None, hint("the package zoo", "DIR")] = None
+    """output folder (or a FILE.safetensors name)"""
+    seed: int = 0
+    """seed of envs, noise and training"""
+    knobs: Annotated[ZooConfig, OmitArgPrefixes] = field(default_factory=ZooConfig)
+
+    def validate(self) -> None:
+        check_seed("seed", self.seed)
+        if self.out is not None and self.out.exists() and not self.out.is_dir():
+            raise CuprlError(f"--out {self.out} exists and is not a folder")
+        self.knobs.validate()
+
+
+def parse_make(argv: Sequence[str]) -> MakeArgs:
+    """`cuprl sources make ARGV`; knobs not given take the task's tuned defaults."""
+    prog = "cuprl sources make"
+    args = parse(MakeArgs, argv, prog)
+    tuned = default_config(args.task)
+    if tuned != ZooConfig():  # this task has its own defaults: the knobs given override those instead
+        args = parse(MakeArgs, argv, prog, default=MakeArgs(task=args.task, out=args.out, seed=args.seed, knobs=tuned))
+    return args
+
+
+def list_main(argv: Sequence[str]) -> int:
+    return _list(parse(ListArgs, argv, "cuprl sources list"))
+
+
+def show_main(argv: Sequence[str]) -> int:
+    print(describe_spec(parse(ShowArgs, argv, "cuprl sources show").spec))
+    return 0
+
+
+def make_main(argv: Sequence[str]) -> int:
+    return _make(parse_make(argv))
+
+
+def _list(args: ListArgs) -> int:
     from rich.console import Console
     from rich.table import Table
 
@@ -169,27 +187,19 @@ def describe_spec(spec: str) -> str:
     raise CuprlError(f"source {spec!r} is not a source spec; expected {SPEC_HELP}")
 
 
-def _show(args: argparse.Namespace) -> int:
-    print(describe_spec(args.spec))
-    return 0
-
-
-def _make(args: argparse.Namespace) -> int:
+def _make(args: MakeArgs) -> int:
     """Make one zoo entry on one torch thread: the MLP is small, and one thread makes runs repeatable."""
     import torch
 
     from cuprl.sources.specs import ZOO_DIR
-    from cuprl.sources.zoo import check_task, default_config, make_command, make_zoo_policy, zoo_out_path
+    from cuprl.sources.zoo import check_task, make_command, make_zoo_policy, zoo_out_path
 
     torch.set_num_threads(1)
     check_task(args.task)
-    knobs = {f.name: getattr(args, f.name) for f in fields(default_config(args.task))}
-    config = replace(default_config(args.task), **{k: v for k, v in knobs.items() if v is not None})
     out = args.out if args.out is not None else ZOO_DIR
-    if out.exists() and not out.is_dir():
-        raise CuprlError(f"--out {out} exists and is not a folder")
-    command = make_command(args.task, args.seed, config, None if args.out is None else args.out)
-    card = make_zoo_policy(args.task, out, args.seed, config, command=command, log=lambda s: print(s, flush=True))
+    command = make_command(args.task, args.seed, args.knobs, args.out)
+    card = make_zoo_policy(args.task, out, args.seed, args.knobs, command=command,
+                           log=lambda s: print(s, flush=True))
     weights = zoo_out_path(args.task, out)
     ev = card["eval"]
     print(

@@ -1,15 +1,14 @@
-"""`cuprl train`: one run of SAC, CUP or a baseline. Options are the TrainConfig fields (tyro)."""
+"""`cuprl train`: one run of SAC, CUP or a baseline. Its options are the TrainConfig fields (cuprl.config),
+parsed by tyro like every other command; the values are checked by cuprl.validation.validate_train_config,
+which the trainer runs before it touches the run directory."""
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import dataclasses
-import io
 import sys
+from collections.abc import Sequence
 
-import tyro
-
+from cuprl.cli.common import parse as parse_args
 from cuprl.config import PRESETS, TrainConfig, from_dict, preset
 from cuprl.errors import CuprlError
 
@@ -33,68 +32,36 @@ the exported policy.safetensors + policy.json.
 refused, naming it."""
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    # Parsing is done by `main` below (tyro); this entry only lists the command in `cuprl --help`.
-    sub.add_parser("train", help="train one run of SAC, CUP or a baseline (see `cuprl train --help`)",
-                   add_help=False)
+def _tyro(defaults: TrainConfig, argv: Sequence[str]) -> TrainConfig:
+    return parse_args(TrainConfig, argv, "cuprl train", default=defaults, description=DESCRIPTION)
 
 
-def _one_line(panel: str) -> str:
-    """tyro's boxed error message, as one line: its first section, plus its first suggestion.
-    (Rich draws the box in Unicode, or in ASCII when stderr is not UTF-8.)"""
-    sections: list[list[str]] = [[]]
-    for raw in panel.splitlines():
-        line = raw.strip()
-        if not line or line[0] in "╭╰┌└+":  # the top and bottom border
-            continue
-        line = line.strip("│|").strip()
-        if line and set(line) <= set("─-━="):
-            sections.append([])
-        elif line:
-            sections[-1].append(line)
-    sections = [sec for sec in sections if sec]
-    if len(sections) > 1 and len(sections[0]) == 1 and ":" not in sections[0][0]:
-        sections = sections[1:]  # without a box the title is a line of its own ("Value error")
-    if not sections:
-        return ""
-    message = " ".join(sections[0]).rstrip(".")
-    for sec in sections[1:]:
-        if sec and sec[0].startswith("Perhaps you meant") and len(sec) > 1:
-            message += f"; did you mean {sec[1].split()[0]}?"
-            break
-    return message
+def _peek(argv: Sequence[str], option: str, default: str) -> str:
+    """The value `argv` gives `option` (the last one, as tyro takes it), before tyro parses: the preset
+    decides the defaults tyro parses against."""
+    value = default
+    for i, arg in enumerate(argv):
+        if arg == option and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(option + "="):
+            value = arg.partition("=")[2]
+    return value
 
 
-def _tyro(defaults: TrainConfig, argv: list[str]) -> TrainConfig:
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            return tyro.cli(TrainConfig, default=defaults, args=argv, prog="cuprl train", description=DESCRIPTION)
-    except SystemExit as e:
-        if e.code not in (0, None):
-            message = _one_line(err.getvalue()) or "bad option"
-            raise CuprlError(f"{message} (`cuprl train --help` lists every option)") from None
-        sys.stderr.write(err.getvalue())
-        raise
-
-
-def parse(argv: list[str]) -> TrainConfig:
+def parse(argv: Sequence[str]) -> TrainConfig:
     """The config of `cuprl train ARGV`. With --resume: the saved run's config, overridden by each
     option given now (the trainer then refuses the overrides a resume cannot take)."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="cpu")
-    pre.add_argument("--algo", default="sac")
-    known, _ = pre.parse_known_args(argv)
-    if known.preset not in PRESETS:
-        raise CuprlError(f"--preset {known.preset!r} is not a preset; choose one of {', '.join(PRESETS)}")
-    defaults = preset(known.preset, known.algo if known.algo in ("sac", "cup") else "sac")
+    preset_name, algo = _peek(argv, "--preset", "cpu"), _peek(argv, "--algo", "sac")
+    if preset_name not in PRESETS:
+        raise CuprlError(f"--preset {preset_name!r} is not a preset; choose one of {', '.join(PRESETS)}")
+    defaults = preset(preset_name, algo if algo in ("sac", "cup") else "sac")
     cfg = _tyro(defaults, argv)
     if cfg.resume:
         cfg = resumed_config(cfg, argv)
     return cfg
 
 
-def resumed_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
+def resumed_config(cfg: TrainConfig, argv: Sequence[str]) -> TrainConfig:
     """On --resume, the saved config with every option given explicitly now applied on top."""
     from pathlib import Path
 
@@ -111,12 +78,12 @@ def resumed_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
     return dataclasses.replace(cfg, run_dir=str(run_dir), resume=True)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    cfg = parse(argv)  # before the training loop's import: `--help` and parse errors pay for no torch
     from cuprl.training.loop import train
     from cuprl.validation import config_warnings
 
-    argv = sys.argv[1:] if argv is None else argv
-    cfg = parse(argv)
     for w in config_warnings(cfg):
         print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
     summary = train(cfg)

@@ -89,22 +89,49 @@ _ATANH_LIMIT = 1.0 - 1e-3
 class ZooConfig:
     """The knobs of one make; every field is a `cuprl sources make` option of the same name."""
 
-    rounds: int = 6  # DAgger rounds after the expert round (at most)
-    stop_after_perfect: int = 2  # stop early once the student succeeded in every episode of this many
-    # consecutive rounds (0: always run `rounds`)
-    expert_episodes: int = 30  # round 0: noisy expert episodes
-    episodes_per_round: int = 20  # each DAgger round: student episodes
-    expert_noise: float = 0.3  # std of Gaussian noise on the expert's actions in round 0
-    student_noise: float = 0.1  # std of Gaussian noise on half of the student's episodes
-    epochs: int = 25  # training epochs over the aggregated data after each round
-    final_epochs: int = 80  # epochs of the last training pass
+    rounds: int = 6
+    """DAgger rounds after the expert round (at most)"""
+    stop_after_perfect: int = 2
+    """stop early after this many rounds in a row where the student always succeeded (0: never)"""
+    expert_episodes: int = 30
+    """noisy expert episodes in round 0"""
+    episodes_per_round: int = 20
+    """student episodes per DAgger round"""
+    expert_noise: float = 0.3
+    """std of the Gaussian noise added to the expert's actions in round 0"""
+    student_noise: float = 0.1
+    """std of the noise on half of the student's episodes"""
+    epochs: int = 25
+    """training epochs over the aggregated data after each round"""
+    final_epochs: int = 80
+    """epochs of the last training pass"""
     batch_size: int = 256
+    """minibatch size"""
     lr: float = 1e-3
-    std_floor: float = 0.1  # pre-tanh std never below this
-    rel_scale: float = 0.01  # > 0: add relative-position input features in units of this many metres
-    post_success_steps: int = 50  # collection episodes end this many steps after the first success
+    """Adam learning rate (cosine-decayed within each training pass)"""
+    std_floor: float = 0.1
+    """lowest pre-tanh std the policy may report"""
+    rel_scale: float = 0.01
+    """> 0 adds relative-position input features in units of this many metres (0: off)"""
+    post_success_steps: int = 50
+    """collection episodes end this many steps after the first success"""
     eval_episodes: int = 50
-    num_envs: int = 10  # env copies stepped in lockstep (batches the network's forward passes)
+    """fresh-goal 500-step episodes of the final evaluation"""
+    num_envs: int = 10
+    """env copies stepped in lockstep (batches the network's forward passes)"""
+
+    def validate(self) -> None:
+        """One-line CuprlError naming the first knob no make can use."""
+        from cuprl.validation import check_nonnegative, check_positive_int, check_rate
+
+        for name in ("rounds", "stop_after_perfect", "post_success_steps", "epochs", "final_epochs"):
+            check_positive_int(name, getattr(self, name), minimum=0)
+        for name in ("expert_episodes", "episodes_per_round", "batch_size", "eval_episodes", "num_envs"):
+            check_positive_int(name, getattr(self, name))
+        for name in ("expert_noise", "student_noise", "rel_scale"):
+            check_nonnegative(name, getattr(self, name))
+        check_rate("lr", self.lr)
+        check_rate("std_floor", self.std_floor)
 
 
 # Per-task overrides of ZooConfig's defaults. Empty: the defaults reach >= 0.9 on all 11 zoo tasks
@@ -398,10 +425,7 @@ def make_zoo_policy(
     """
     check_task(task)
     config = config or default_config(task)
-    if config.rounds < 0 or config.expert_episodes < 1 or config.eval_episodes < 1 or config.num_envs < 1:
-        raise CuprlError("rounds must be >= 0 and expert-episodes, eval-episodes, num-envs >= 1")
-    if not (config.std_floor > 0 and config.lr > 0 and config.batch_size > 0):
-        raise CuprlError("std-floor, lr and batch-size must be positive")
+    config.validate()
     weights_path = zoo_out_path(task, out_path)
     start = time.perf_counter()
     torch.manual_seed(seed)
