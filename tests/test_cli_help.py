@@ -1,5 +1,6 @@
 """Every command's help through the real CLI (issue #13 item 4): it exits 0, describes every option, shows each
-default once, leaks no snake_case option name and no argparse escape (%%)."""
+default once, leaks no snake_case option name and no argparse escape (%%). Help and the listing commands
+import no torch (issue #12: it costs 1.5-2 s before anything is printed)."""
 
 from __future__ import annotations
 
@@ -63,8 +64,9 @@ def _field_names(*classes: type) -> set[str]:
 
 @pytest.mark.parametrize("argv", HELP_ARGVS, ids=" ".join)
 def test_help_is_clean(argv):
-    rc, out, err, _ = cli_probe(argv)
+    rc, out, err, torch_imported = cli_probe(argv)
     assert rc == 0 and err == "", err
+    assert not torch_imported, f"`cuprl {' '.join(argv)}` imported torch"
     assert "%%" not in out
     assert not re.search(r"--[a-z]+_[a-z_]*", out), "an option spelled with underscores"
     entries = _option_entries(out)
@@ -91,3 +93,27 @@ def test_top_level_help_lists_every_command_on_one_line():
     for c in CLI.commands:
         mine = [line for line in lines if line.split()[:1] == [c.name]]
         assert len(mine) == 1 and c.summary in mine[0] and len(mine[0]) <= 80, (c.name, out)
+
+
+LISTINGS = [["tasks"], ["sources", "list"], ["sources", "show", "zoo:push-v3"]]
+
+
+@pytest.mark.parametrize("argv", LISTINGS, ids=" ".join)
+def test_listings_import_no_torch(argv):
+    rc, out, err, torch_imported = cli_probe(argv)
+    assert rc == 0 and out.strip(), err
+    assert not torch_imported, f"`cuprl {' '.join(argv)}` imported torch"
+
+
+def test_sources_list_is_one_line_per_policy_in_80_columns():
+    from cuprl.sources.zoo import list_zoo
+
+    rc, out, err, _ = cli_probe(["sources", "list"], columns=80)
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert all(len(line) <= 80 for line in lines), out
+    for row in list_zoo():
+        mine = [line for line in lines if row["name"] in line.split()]
+        assert len(mine) == 1 and f"{row['success']:.2f}" in mine[0], (row["name"], out)
+    table_rows = [line for line in lines if line.startswith("│")]
+    assert len(table_rows) == len(list_zoo()), out  # no cell wrapped onto a second line

@@ -17,7 +17,8 @@ from cuprl.errors import CuprlError
 from cuprl.policies.export import load_policy, read_card, sha256_file
 from cuprl.sources import load_source
 from cuprl.sources.specs import ZOO_DIR
-from cuprl.sources.zoo import ZOO_TASKS, ZooConfig, _Student, input_map, list_zoo, make_command
+from cuprl.sources.zoo import ZOO_TASKS, ZooConfig, list_zoo, make_command
+from cuprl.zoo_build import _Student, input_map
 
 torch.set_num_threads(1)
 

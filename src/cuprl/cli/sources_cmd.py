@@ -1,7 +1,7 @@
 """`cuprl sources`: list, inspect and (re)make the source policies CUP can reuse.
 
-`list` and `show` only read cards (no torch work), so they answer instantly; `make` distils one
-Meta-World scripted expert into a zoo policy (see cuprl.sources.zoo for how and why).
+`list` and `show` only read cards (cuprl.sources.zoo, cuprl.policies.card: no torch), so they answer at
+once; `make` distils one Meta-World scripted expert into a zoo policy (cuprl.zoo_build says how and why).
 """
 
 from __future__ import annotations
@@ -17,21 +17,8 @@ from tyro.conf import OmitArgPrefixes, Positional
 
 from cuprl.cli.common import Command, Group, hint, parse
 from cuprl.errors import CuprlError
-from cuprl.sources.zoo import ZooConfig, default_config
+from cuprl.sources.zoo import SPEC_HELP, ZooConfig, default_config
 from cuprl.validation import check_seed
-
-
-def _spec_help() -> str:
-    """cuprl.sources.specs.SPEC_HELP, read from its source: importing cuprl.sources imports torch,
-    which `cuprl --help` should not pay for (a test keeps the two equal)."""
-    import re
-
-    text = (Path(__file__).resolve().parent.parent / "sources" / "specs.py").read_text()
-    m = re.search(r'^SPEC_HELP = "([^"\n]*)"', text, re.M)
-    return m.group(1) if m else "zoo:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy"
-
-
-SPEC_HELP = _spec_help()
 
 SOURCES = Group(
     prog="cuprl sources",
@@ -80,7 +67,7 @@ class ShowArgs:
 class MakeArgs:
     """Distil TASK's scripted expert into a tanh-Gaussian MLP (behaviour cloning with DAgger noise
     injection), evaluate it over fresh-goal episodes and write TASK.safetensors + TASK.json. Knobs left
-    out take the task's tuned defaults (cuprl.sources.zoo.TASK_DEFAULTS; shown are the generic ones)."""
+    out take the task's tuned defaults where it has any (the defaults shown are the generic ones)."""
 
     task: Annotated[Positional[str], hint(metavar="TASK")]
     """a Meta-World v3 task, e.g. push-v3 (see `cuprl tasks`)"""
@@ -153,8 +140,8 @@ def _human_size(n: int) -> str:
 
 def describe_spec(spec: str) -> str:
     """The card of `spec` as indented JSON, or a one-line description for scripted:/random specs."""
-    from cuprl.policies.export import read_card
-    from cuprl.sources.specs import SPEC_HELP, zoo_policy_path
+    from cuprl.policies.card import read_card
+    from cuprl.sources.zoo import zoo_policy_path
 
     spec = spec.strip()
     kind, _, rest = spec.partition(":")
@@ -191,8 +178,8 @@ def _make(args: MakeArgs) -> int:
     """Make one zoo entry on one torch thread: the MLP is small, and one thread makes runs repeatable."""
     import torch
 
-    from cuprl.sources.specs import ZOO_DIR
-    from cuprl.sources.zoo import check_task, make_command, make_zoo_policy, zoo_out_path
+    from cuprl.sources.zoo import ZOO_DIR, make_command, zoo_out_path
+    from cuprl.zoo_build import check_task, make_zoo_policy
 
     torch.set_num_threads(1)
     check_task(args.task)

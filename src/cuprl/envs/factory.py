@@ -18,10 +18,19 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
-from cuprl.envs import toy
 from cuprl.errors import CuprlError
 
-toy.register()
+
+def _register_toy_envs() -> None:
+    """The PointGoal test tasks of cuprl.envs.toy, by entry-point string: gymnasium imports that module
+    (and torch, which its scripted source needs) only when one of them is made, not with this one."""
+    for env_id, sparse in (("cuprl/PointGoal-v0", False), ("cuprl/PointGoalSparse-v0", True)):
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="cuprl.envs.toy:PointGoalEnv", max_episode_steps=50,
+                         kwargs={"sparse": sparse})
+
+
+_register_toy_envs()
 
 _GOAL_OBSERVABLE_SUFFIX = "-goal-observable"
 

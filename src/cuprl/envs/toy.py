@@ -6,7 +6,8 @@ episode; obs = (position, goal), action = velocity in [-1, 1]^2 (step 0.1), 50 s
 10 * max(0, 1 - distance / reward_radius) (Meta-World's 0-10 scale), nothing farther than
 `reward_radius` (0.25) from the goal, so undirected exploration finds reward only now and then:
 a policy that "goes to the goal" is a useful CUP source there (`GoToGoalSource`), a random one
-is not.
+is not. Both ids are registered by cuprl.envs.factory (by name, so that importing the factory does not
+import this module and torch with it).
 """
 
 from __future__ import annotations
@@ -67,9 +68,3 @@ class GoToGoalSource(SourcePolicy):
         direction = ((obs[:, 2:] - obs[:, :2]) / STEP).clamp(-0.9, 0.9)
         mean = torch.atanh(direction)
         return mean, torch.full_like(mean, math.log(self.std))
-
-
-def register() -> None:
-    for env_id, sparse in (("cuprl/PointGoal-v0", False), ("cuprl/PointGoalSparse-v0", True)):
-        if env_id not in gym.registry:
-            gym.register(env_id, entry_point=PointGoalEnv, max_episode_steps=50, kwargs={"sparse": sparse})

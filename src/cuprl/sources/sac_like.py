@@ -2,7 +2,7 @@
 
 Why: CUP's sources in the paper are SAC policies trained on their own tasks: stochastic, with mean
 log pi near SAC's equilibrium +|A| nats (target entropy -|A|; +4 for Meta-World's 4-D actions) and
-pre-tanh means that are not saturated. The DAgger clones of `zoo:TASK` (`cuprl.sources.zoo`) are
+pre-tanh means that are not saturated. The DAgger clones of `zoo:TASK` (`cuprl.zoo_build`) are
 near-deterministic (std floor 0.1) with pre-tanh means up to |33|, so their exact tanh-Gaussian
 log pi is 5-11 nats on their own states and CUP's score Q - alpha * log pi (Eq. 7) ranks them
 below the wide target policy for a reason the paper's sources never had. A `zoo-sac:TASK` policy
@@ -19,14 +19,14 @@ How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clon
    saturated action stays near the bound). The new actor, a plain `TanhGaussianActor` of the clone's
    architecture, starts from the clone's weights (the clone's first layer holds its folded
    centimetre-scale relative-position features, which a raw-observation MLP learns badly from
-   scratch: see zoo.py, point 4) and is fitted by MSE on the pre-tanh mean.
+   scratch: see cuprl.zoo_build, point 4) and is fitted by MSE on the pre-tanh mean.
 3. Std: one log-std for every action dimension and every state (the log-std rows of the last layer
    set to weight 0, bias c: exact). c is found by bisection so that the mean exact tanh-Gaussian
    log pi (`tanh_gaussian_log_prob` at sampled actions, fixed noise draws) over the step-1 states
    equals `target_log_pi` (+|A| by default), on the decreasing branch of log pi(c).
 4. Measured and recorded in the card: mean log pi on the fit states and on the new policy's own
    stochastic evaluation states, max |pre-tanh mean|, the clone's mean log pi on the same states,
-   and success over the zoo's 50 fresh-goal evaluation episodes (`zoo.evaluate_actor`, the same
+   and success over the zoo's 50 fresh-goal evaluation episodes (`zoo_build.evaluate_actor`, the same
    env seeds) with the deterministic action tanh(mean) and with sampled actions.
 """
 
@@ -45,10 +45,10 @@ from cuprl.envs.factory import make_env
 from cuprl.envs.pool import derive_seed
 from cuprl.policies.export import load_policy, policy_paths, read_card, save_policy, sha256_file
 from cuprl.policies.networks import TanhGaussianActor, tanh_gaussian_log_prob
-from cuprl.sources.zoo import _EVAL_TAG, EPISODE_STEPS, _NullExpert, _rollout, _versions, evaluate_actor
+from cuprl.zoo_build import _EVAL_TAG, EPISODE_STEPS, _NullExpert, _rollout, _versions, evaluate_actor
 
 MADE_BY = "SAC-like reshaping of the zoo's DAgger clone: soft-limited mean, constant std fitted to a target log pi"
-_STATES_TAG = 3  # derive_seed tag of the state-collection envs (zoo.py uses 1 and 2)
+_STATES_TAG = 3  # derive_seed tag of the state-collection envs (zoo_build.py uses 1 and 2)
 
 
 def soft_limit(mean: torch.Tensor, limit: float) -> torch.Tensor:
@@ -147,7 +147,7 @@ def set_constant_log_std(actor: TanhGaussianActor, log_std: float) -> None:
 def evaluate_stochastic(
     actor: TanhGaussianActor, task: str, seed: int, episodes: int = 50, num_envs: int = 10
 ) -> tuple[dict[str, float], np.ndarray]:
-    """`zoo.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states."""
+    """`zoo_build.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states."""
     envs = [make_env(task, derive_seed(seed, _EVAL_TAG, i)) for i in range(min(num_envs, episodes))]
     gen = torch.Generator().manual_seed(seed)
 

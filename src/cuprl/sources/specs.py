@@ -12,18 +12,7 @@ from cuprl.errors import CuprlError
 from cuprl.policies.export import load_policy
 from cuprl.sources.base import ActorSource, RandomSource, SourcePolicy
 from cuprl.sources.scripted import ScriptedSource
-
-ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
-SPEC_HELP = "zoo:TASK, zoo-sac:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy/run directory"
-
-
-def zoo_policy_path(task: str) -> Path:
-    """The zoo's weights file for `task`, or a one-line error listing what the zoo has."""
-    path = ZOO_DIR / f"{task}.safetensors"
-    if not path.exists():
-        have = sorted(p.stem for p in ZOO_DIR.glob("*.safetensors"))
-        raise CuprlError(f"the zoo has no policy for {task!r}; it has: {', '.join(have) or 'nothing yet'}")
-    return path
+from cuprl.sources.zoo import SPEC_HELP, ZOO_DIR, zoo_policy_path  # noqa: F401  (the catalogue's; no torch)
 
 
 def load_source(spec: str, observation_dim: int, action_dim: int, device: str = "cpu") -> SourcePolicy:
