@@ -2,8 +2,8 @@
 
 Two presets fill the defaults; any field can still be overridden on the command line:
 - `paper`: the paper's Table (Appendix "Hyper-Parameter Details") and the authors' code (docs/design.md).
-- `cpu`: a smaller setting chosen by measurement to learn fastest per wall-clock second on a
-  2-core CPU (benchmarks/results/cpu_preset.md).
+- `cpu`: a smaller setting chosen by learning per wall-clock second on a 2-core CPU
+  (benchmarks/results/preset_learning/).
 """
 
 from __future__ import annotations
@@ -269,7 +269,10 @@ def preset(name: str, algo: str = "sac") -> TrainConfig:
             algo=algo,  # type: ignore[arg-type]
             preset="cpu",
             steps=200_000,
-            num_envs=1,
+            # Two env copies and one update per iteration = 0.5 updates per transition, chosen by learning
+            # per wall-clock on reach-v3 (benchmarks/results/preset_learning/): the same success per env step
+            # as 1 update per transition (3 seeds each), at twice the env steps per second.
+            num_envs=2,
             updates_per_iteration=1,
             random_steps=5_000,
             eval_every=10_000,
