@@ -248,12 +248,13 @@ def pendulum_run(tmp_path_factory) -> tuple[Path, str]:
              "--eval-episodes", "1", "--sac.hidden", "16", "16", "--sac.batch-size", "32", "--buffer-size", "1000",
              "--run-dir", str(d), cwd=d.parent)
     assert r.returncode == 0, r.stderr
-    return d, r.stderr
+    return d, r.stderr + r.stdout
 
 
 def test_env_without_success_shows_return_not_nan(pendulum_run):
     _, err = pendulum_run
-    lines = [line for line in err.splitlines() if line.startswith("step ")]
+    lines = [line for line in err.splitlines() if line.startswith(("step ", "done: "))]
+    assert any(line.startswith("done: ") for line in lines), err
     assert lines and all("success" not in line and "return" in line for line in lines), err
 
 

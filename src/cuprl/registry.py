@@ -66,7 +66,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            docs="docs/design.md"),
     Method("cup", "CUP", "Zhang, Li, Zhang, NeurIPS 2022",
            "the critic picks the best candidate per state; the actor loss gains beta_s * KL to that guidance",
-           "cuprl.learners.cup:build", config_section="cup", optimizer_lrs=_SAC_LRS, cost_vs_sac=2.1,
+           "cuprl.learners.cup:build", config_section="cup", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.4,
            docs="docs/design.md"),
     Method("multipolar", "MULTIPOLAR", "Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020",
            "the actor's mean is a learned weighting of the source actions plus a residual",

@@ -76,9 +76,10 @@ def main(argv: Sequence[str]) -> int:
     return run(parse(ExperimentArgs, argv, "cuprl experiment"))
 
 
-# env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2), and each method's
-# time per env step relative to SAC: docs/experiments.md "Cost per run"
-SAC_STEPS_PER_S = {("cpu", "fp32"): 61.0, ("paper", "fp32"): 21.0, ("paper", "bf16"): 34.0, ("cpu", "bf16"): 61.0}
+# env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2-3; cpu: 0.5 updates per
+# transition, benchmarks/results/preset_learning/timing.json), and each method's time per env step
+# relative to SAC: docs/experiments.md "Cost per run"
+SAC_STEPS_PER_S = {("cpu", "fp32"): 150.0, ("paper", "fp32"): 21.0, ("paper", "bf16"): 34.0, ("cpu", "bf16"): 150.0}
 COST_VS_SAC = {m.name: m.cost_vs_sac for m in METHODS.values()}
 
 
@@ -97,7 +98,7 @@ def estimate_line(planned, workers: int | None) -> str:
         ckpt = latest_checkpoint(spec.run_dir) if state == "resume" else None
         if ckpt is not None:
             done = int(ckpt.stem.split("_")[1])
-        rate = SAC_STEPS_PER_S.get((c.preset, c.sac.precision), 61.0) / COST_VS_SAC.get(c.algo, 1.0)
+        rate = SAC_STEPS_PER_S.get((c.preset, c.sac.precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
         seconds += max(c.steps - done, 0) / rate
         todo += 1
     if not todo:

@@ -5,6 +5,7 @@ which the trainer runs before it touches the run directory."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from collections.abc import Sequence
 
@@ -87,6 +88,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for w in config_warnings(cfg):
         print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
     summary = train(cfg)
-    print(f"done: {summary['step']} steps, success {summary.get('success_rate', float('nan')):.2f}, "
-          f"return {summary.get('return', float('nan')):.1f} -> {summary['run_dir']}")
+    success = summary.get("success_rate", float("nan"))
+    # envs without a success flag (Pendulum-v1, ...) report NaN: show what they have, the return
+    shown = "" if math.isnan(success) else f"success {success:.2f}, "
+    print(f"done: {summary['step']} steps, {shown}return {summary.get('return', float('nan')):.1f} -> "
+          f"{summary['run_dir']}")
     return 0
