@@ -173,11 +173,11 @@ def test_sweep_resumes_interrupted_skips_finished_and_reports_failures(tmp_path)
 
 
 def test_a_run_being_trained_elsewhere_is_refused(tmp_path):
-    from cuprl.experiments.sweep import _lock_run_dir
+    from cuprl.experiments.sweep import lock_run_dir
 
     spec = toy_grid("push-on-push", tmp_path)[0]
     spec.run_dir.mkdir(parents=True)
-    held = _lock_run_dir(spec.run_dir)  # as another sweep's worker would hold it
+    held = lock_run_dir(spec.run_dir)  # as another sweep's worker would hold it
     try:
         res = execute_run(dataclasses.asdict(spec.config), spec.meta())
     finally:
@@ -233,13 +233,7 @@ def _synthetic_run(root, experiment, task, variant, algo, seed, level, ea=False)
     return d
 
 
-@pytest.mark.parametrize("use_rliable", [True, False])
-def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
-    if use_rliable:
-        try:
-            from rliable import library, metrics  # noqa: F401
-        except Exception as e:  # not installed, or broken by its dependencies (rliable 1.2 with pandas 3)
-            pytest.skip(f"rliable not importable: {type(e).__name__}")
+def test_report_from_synthetic_runs_has_every_figure(tmp_path):
     root = tmp_path / "runs"
     tasks = ("hammer-v3", "push-wall-v3", "cuprl/PointGoal-v0")
     for task in tasks:
@@ -251,8 +245,7 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
     out = tmp_path / "report"
     buf = io.StringIO()
     with contextlib.redirect_stderr(buf):
-        argv = ["report", str(root), "--out", str(out), "--reps", "300"] + ([] if use_rliable else ["--no-rliable"])
-        assert main(argv) == 0
+        assert main(["report", str(root), "--out", str(out), "--reps", "300"]) == 0
     md = (out / "report.md").read_text()
     figures = ["success_rate.png", "return.png", "aggregate_iqm.png", "probability_of_improvement.png",
                "selection/hammer-v3_cup.png", "selection/push-wall-v3_cup.png",
@@ -263,7 +256,7 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
     assert len(list(out.rglob("*.png"))) == len(figures)
     summary = json.loads((out / "summary.json").read_text())
     agg = summary["aggregate"]
-    assert agg["backend"] == ("rliable" if use_rliable else "numpy") and agg["reference"] == "cup"
+    assert agg["backend"] == "numpy" and agg["notice"] is None and agg["reference"] == "cup"  # one path, always
     assert set(agg["iqm"]) == {"cup", "sac", "multipolar"} and agg["iqm"]["multipolar"]["tasks"] == 1
     assert agg["poi"]["sac"]["poi"] > 0.9 and agg["poi"]["sac"]["lo"] <= agg["poi"]["sac"]["poi"]
     assert agg["iqm"]["cup"]["lo"] <= agg["iqm"]["cup"]["iqm"] <= agg["iqm"]["cup"]["hi"]
@@ -277,7 +270,7 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path, use_rliable):
     expected_auc = np.mean([read_metrics(root / "main" / "hammer-v3" / "cup" / f"s{s}")[i]["eval/success_rate"]
                             for s in range(3) for i in range(5)])
     assert rows[("hammer-v3", "cup")]["auc"] == pytest.approx(expected_auc)
-    assert ("rliable not used" in md) != use_rliable
+    assert "Notices:" not in md
 
 
 def test_status_of_a_killed_driver_is_reported_stale(tmp_path):
@@ -305,16 +298,16 @@ def test_report_labels_a_guided_cup_run_apart_from_paper_cup():
 
 
 def test_sweep_eta_uses_the_last_interval_and_waits_out_the_random_phase(tmp_path):
-    from cuprl.experiments.sweep import SweepSummary, _eta
+    from cuprl.experiments.sweep import SweepSummary, eta_line
 
     runs = toy_grid("push-on-push", tmp_path, seeds=1)
     specs = {r.key: r for r in runs}
     summary = SweepSummary(tmp_path / "s.json", {k: {"status": "running", "step": 0} for k in specs})
     steps = {k: s.config.steps for k, s in specs.items()}
     state = {"done": 0.0, "time": 0.0}
-    assert "random-action phase" in _eta(summary, specs, steps, state)
+    assert "random-action phase" in eta_line(summary, specs, steps, state)
     for k, s in specs.items():
         summary.runs[k]["step"] = s.config.random_steps + 10
     state["time"] -= 1e9  # pretend the interval was long: the rate is tiny, the ETA large but given
-    line = _eta(summary, specs, steps, state)
+    line = eta_line(summary, specs, steps, state)
     assert "ETA" in line and "random-action" not in line

@@ -75,3 +75,15 @@ def test_stratified_bootstrap_matches_rliable():
                                            reps=2_000, random_state=np.random.RandomState(0))
     assert ours[0] == pytest.approx(point["xy"][0])
     assert abs(ours[1] - ci["xy"][0][0]) < 0.04 and abs(ours[2] - ci["xy"][1][0]) < 0.04
+
+
+def test_report_aggregate_is_one_seeded_path():
+    from cuprl.experiments.report_stats import aggregate
+
+    rng = np.random.default_rng(5)
+    scores = {"cup": {"a": rng.random(5), "b": rng.random(5)}, "sac": {"a": rng.random(4), "b": rng.random(4)}}
+    first, again = aggregate(scores, "cup", reps=500), aggregate(scores, "cup", reps=500)
+    assert first == again and first["backend"] == "numpy"  # the same numbers on every call
+    cup = np.stack([scores["cup"]["a"], scores["cup"]["b"]], axis=1)
+    assert first["iqm"]["cup"]["iqm"] == pytest.approx(stats.iqm(cup))
+    assert first["poi"]["sac"]["lo"] <= first["poi"]["sac"]["poi"] <= first["poi"]["sac"]["hi"]

@@ -14,10 +14,18 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cuprl.errors import CuprlError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from cuprl.config import TrainConfig
+    from cuprl.experiments.grid import RunSpec
 
 DEFAULT_TARGET = "hammer-v3"
 DEFAULT_SOURCES = ("zoo:reach-v3", "zoo:push-v3", "zoo:pick-place-v3")
@@ -25,6 +33,8 @@ DEFAULT_SOURCES = ("zoo:reach-v3", "zoo:push-v3", "zoo:pick-place-v3")
 
 @dataclass
 class DemoConfig:
+    """The demo's settings (`cuprl demo`'s options)."""
+
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
     steps: int = 20_000
@@ -46,11 +56,11 @@ class DemoConfig:
         return list(range(self.seed_start, self.seed_start + self.seeds))
 
 
-def demo_runs(demo: DemoConfig):
+def demo_runs(demo: DemoConfig) -> list[RunSpec]:
     """The demo's runs: the `demo` grid on the chosen target and sources, one CUP and one SAC run per seed."""
     from cuprl.experiments.grid import expand
 
-    def configure(cfg):
+    def configure(cfg: TrainConfig) -> TrainConfig:
         return dataclasses.replace(
             cfg, eval_episodes=demo.eval_episodes, sources=tuple(demo.sources) if cfg.algo != "sac" else (),
             cup=dataclasses.replace(cfg.cup, **demo.cup_overrides),
@@ -63,6 +73,7 @@ def demo_runs(demo: DemoConfig):
 
 
 def run_demo(demo: DemoConfig) -> Path:
+    """Check the target and sources, train (or finish) the demo's runs, write the report and the verdict."""
     from rich.console import Console
 
     from cuprl.envs.factory import EnvSpec, make_env, validate_task
@@ -96,18 +107,19 @@ def run_demo(demo: DemoConfig) -> Path:
     return write_demo_summary(demo, runs, out, wall, trained, console, report)
 
 
-def cup_settings(cfg) -> str:
+def cup_settings(cfg: TrainConfig) -> str:
+    """The CUP settings a reader needs to judge the verdict, in one line."""
     c, s = cfg.cup, cfg.sac
     return (f"initial temperature {s.init_temperature:g}, KL from {c.kl_start} steps, Eq. 7 log-density "
             f"{c.score_log_prob}, scoring in {c.score_precision}, guided exploration {c.guided_exploration:g}, "
             f"source mean limit {cfg.source_mean_limit}")
 
 
-def write_demo_summary(demo: DemoConfig, runs, out: Path, wall_s: float, trained: bool, console, report: Path
-                       ) -> Path:
+def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wall_s: float, trained: bool,
+                       console: Console, report: Path) -> Path:
     """The verdict (CUP vs SAC on the area under the success curve), appended to report.md, printed, and
     saved in demo.json; and a video of one final CUP policy."""
-    from cuprl.experiments.paper_report import find_runs, group_runs
+    from cuprl.experiments.report_runs import SUCCESS, find_runs, group_runs
     from cuprl.experiments.verdict import compare, success_auc
 
     records, _ = find_runs([out / "runs"])
@@ -115,7 +127,7 @@ def write_demo_summary(demo: DemoConfig, runs, out: Path, wall_s: float, trained
     if "cup" not in by or "sac" not in by:
         raise CuprlError(f"{out}: the demo needs finished cup and sac runs on {demo.target}")
     up_to = min(r.last_step for recs in by.values() for r in recs)
-    aucs = {m: [success_auc(r.series("eval/success_rate"), up_to) for r in by[m]] for m in ("cup", "sac")}
+    aucs = {m: [success_auc(r.series(SUCCESS), up_to) for r in by[m]] for m in ("cup", "sac")}
     cmp = compare(demo.target, "CUP", "SAC", aucs["cup"], aucs["sac"], up_to)
     # Wall time: this call's, when it trained; a call that only rebuilt the report keeps the earlier figure.
     previous = out / "demo.json"

@@ -1,6 +1,7 @@
 """Per-method summary rows of run directories (final/best/mean success, return, speed) as a markdown table.
 
-(Experiment reports with intervals are cuprl.experiments.paper_report; the demo uses that too.)"""
+Plain means, no intervals: the quick table of benchmarks/collect_runs.py. Experiment reports with
+intervals, the demo's included, are cuprl.experiments.paper_report."""
 
 from __future__ import annotations
 

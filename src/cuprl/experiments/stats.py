@@ -3,8 +3,10 @@
 Why our own: the curve bands (95% percentile bootstrap of the mean across seeds, as in the paper's
 figures) are needed at every evaluation step and must not pull in scipy; the aggregate metrics
 follow Agarwal et al. 2021 ("Deep RL at the edge of the statistical precipice", the `rliable`
-library), and `cuprl report` uses rliable itself when it is importable and these functions when
-it is not. tests/test_stats.py checks them against scipy.stats.bootstrap and rliable.
+library). They are the one statistics path of `cuprl report` and the demo's verdict: always
+installed, and seeded (rliable's resampling draws from numpy's unseeded global generator, so its
+intervals change from one call to the next). tests/test_stats.py checks them against
+scipy.stats.bootstrap and rliable.
 """
 
 from __future__ import annotations

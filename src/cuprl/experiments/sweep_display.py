@@ -1,0 +1,128 @@
+"""What a sweep shows: its opening and closing lines, a line per finished or failed run, and either live
+progress bars (a terminal) or a heartbeat line a minute with the ETA (logs, which bars would flood).
+
+`SweepDisplay` is the scheduler's `SweepEvents`; it only reads the sweep's records, never changes them.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cuprl.experiments.grid import RunSpec
+from cuprl.experiments.sweep_backends import UNLIMITED, Backend
+from cuprl.experiments.sweep_state import FINAL_STATES, SweepSummary
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+HEARTBEAT_S = 60.0
+
+
+class SweepDisplay:
+    """The console side of one sweep (used as a context manager around the scheduler: the live bars)."""
+
+    def __init__(self, console: Console, specs: dict[str, RunSpec], todo: list[str], show_progress: bool = True):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = console
+        self.specs = specs
+        self.show_progress = show_progress
+        self.live = show_progress and console.is_terminal
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                            disable=not self.live)
+        self.bars: dict[str, Any] = {}
+        self.overall: Any = None
+        self.todo_steps = {key: specs[key].config.steps for key in todo}
+        self.last_line = time.monotonic()
+        self.eta_state = {"done": 0.0, "time": self.last_line}  # (re)started when training starts
+
+    def _print(self, text: str, markup: bool = True) -> None:
+        # run keys and error messages may hold brackets: those lines are printed without markup
+        self.console.print(text, highlight=False, **({} if markup else {"markup": False}))
+
+    # ----- before and after ------------------------------------------------------------------------
+    def refused(self, summary: SweepSummary) -> None:
+        for key, rec in summary.runs.items():
+            if rec["status"] == "failed":
+                self._print(f"REFUSED {key}: {rec['error']}", markup=False)
+
+    def nothing_to_train(self, root: Path, summary: SweepSummary) -> None:
+        self._print(f"{root}: nothing to train ({summary.count('skipped')} of {len(summary.runs)} runs finished, "
+                    f"{summary.count('failed')} refused)")
+
+    def starting(self, experiment: str, root: Path, summary: SweepSummary, backend: Backend) -> None:
+        self._print(f"sweep {experiment}: {len(summary.runs)} runs, {len(self.todo_steps)} to train "
+                    f"({summary.count('skipped')} finished, {summary.count('failed')} refused), backend "
+                    f"{backend.name}, up to {backend.capacity if backend.capacity < UNLIMITED else 'cluster-wide'} "
+                    f"at once -> {root}/")
+
+    def ended(self, experiment: str, summary: SweepSummary) -> None:
+        self._print(f"sweep {experiment}: {summary.count('done')} trained, {summary.count('skipped')} already "
+                    f"finished, {summary.count('failed')} failed -> {summary.status_path}")
+
+    def __enter__(self) -> SweepDisplay:
+        # the clocks start with the training, not with a backend's start-up (a Ray instance takes seconds)
+        self.last_line = time.monotonic()
+        self.eta_state = {"done": 0.0, "time": self.last_line}
+        self.bar.__enter__()
+        self.overall = self.bar.add_task("[bold]runs finished", total=len(self.specs), info="")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.__exit__(*exc)
+
+    # ----- SweepEvents -----------------------------------------------------------------------------
+    def progress(self, key: str, step: int, success: float | None) -> None:
+        if key not in self.bars:
+            self.bars[key] = self.bar.add_task(f"  {key}", total=self.specs[key].config.steps, info="")
+        self.bar.update(self.bars[key], completed=step, info="" if success is None else f"success {success:.2f}")
+
+    def finished(self, key: str, result: dict[str, Any]) -> None:
+        if key in self.bars:
+            self.bar.remove_task(self.bars.pop(key))
+        if result.get("status") == "done":
+            succ = result.get("success")
+            self._print(f"done    {key}  step {result.get('step')}  success "
+                        f"{'-' if succ is None else f'{succ:.2f}'}  ({result.get('wall_s', 0):.0f} s)"
+                        + (f"  [EA skipped: {result['ea_error']}]" if result.get("ea_error") else ""), markup=False)
+        else:
+            self._print(f"FAILED  {key}: {result.get('error')}", markup=False)
+
+    def polled(self, summary: SweepSummary) -> None:
+        finals = sum(summary.count(s) for s in FINAL_STATES)
+        counts = (f"done {summary.count('done') + summary.count('skipped')}  running "
+                  f"{summary.count('running')}  failed {summary.count('failed')}  "
+                  f"pending {summary.count('pending') + summary.count('queued')}")
+        self.bar.update(self.overall, completed=finals, info=counts)
+        if self.show_progress and not self.live and time.monotonic() - self.last_line > HEARTBEAT_S:
+            self._print(f"runs of {len(self.specs)}: {counts}  "
+                        f"{eta_line(summary, self.specs, self.todo_steps, self.eta_state)}")
+            self.last_line = time.monotonic()
+
+
+def eta_line(summary: SweepSummary, specs: dict[str, RunSpec], todo_steps: dict[str, int],
+             last: dict[str, float]) -> str:
+    """'env steps A/B, R steps/s, ETA M min' over the runs this sweep trains, from their reported steps.
+
+    The rate is the last heartbeat interval's, not the average since the start: the uniform-random phase
+    runs many times faster than learning, so while a run is still in it no ETA is given.
+    """
+    total = sum(todo_steps.values())
+    done = 0
+    warming = False
+    for key, steps in todo_steps.items():
+        rec = summary.runs[key]
+        step = steps if rec["status"] in FINAL_STATES else int(rec.get("step") or 0)
+        warming |= rec["status"] == "running" and step < specs[key].config.random_steps
+        done += step
+    now = time.monotonic()
+    rate = (done - last.get("done", 0.0)) / max(now - last.get("time", now - 1.0), 1e-9)
+    last.update(done=done, time=now)
+    if warming:
+        eta = "ETA once the random-action phase ends"
+    else:
+        eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
+    return f"env steps {done}/{total}, {rate:.0f} steps/s, {eta}"

@@ -1,0 +1,99 @@
+"""The sweep's scheduler: which run starts next, how many at once, what an interruption leaves behind.
+
+Runs start in the order given (seed-major grids: a sweep cut short stays comparable) whenever the
+backend has a free slot; every progress report and result updates the run's record, and the status
+file is rewritten on each change (and every few seconds). Ctrl-C or SIGTERM stops the workers and
+records the runs that were going as interrupted. The scheduler prints nothing: it tells a
+`SweepEvents` (the display) what happened.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable
+from typing import Any, Protocol
+
+from cuprl.experiments.grid import RunSpec
+from cuprl.experiments.sweep_backends import Backend
+from cuprl.experiments.sweep_state import FINAL_STATES, SweepSummary, now
+
+POLL_S = 1.0  # how long one poll of the backend waits for news
+WRITE_EVERY_S = 5.0  # the status file's refresh without changes (the runs' steps move on)
+
+
+class SweepEvents(Protocol):
+    """What the scheduler reports, as it happens."""
+
+    def progress(self, key: str, step: int, success: float | None) -> None: ...
+
+    def finished(self, key: str, result: dict[str, Any]) -> None: ...
+
+    def polled(self, summary: SweepSummary) -> None: ...
+
+
+def schedule(summary: SweepSummary, specs: dict[str, RunSpec], todo: Iterable[str], backend: Backend,
+             events: SweepEvents) -> None:
+    """Train the runs `todo` on `backend` until every one is done or failed, keeping `summary` and its file
+    up to date. Re-raises KeyboardInterrupt (also for SIGTERM) after recording the interruption."""
+    queue: deque[str] = deque(todo)
+    last_write = time.monotonic()
+    previous_term = _term_as_interrupt()
+    try:
+        while queue or backend.in_flight():
+            in_flight, submitted = backend.in_flight(), False
+            while queue and in_flight < backend.capacity:
+                key = queue.popleft()
+                backend.submit(specs[key])
+                in_flight, submitted = in_flight + 1, True
+                # a Ray task may wait for resources: it is running once it reports a step
+                summary.runs[key].update(status="queued" if backend.name == "ray" else "running", started=now())
+            if submitted:
+                summary.write()
+            progress, results = backend.poll(POLL_S)
+            changed = bool(results)
+            for key, (step, success) in progress.items():
+                if key not in summary.runs or summary.runs[key]["status"] in FINAL_STATES:
+                    continue  # a late report of a run already recorded (Ray's board outlives its tasks)
+                rec = summary.runs[key]
+                if rec["status"] != "running":
+                    rec["status"], changed = "running", True
+                rec["step"], rec["success"] = step, success
+                events.progress(key, step, success)
+            for key, res in results.items():
+                rec = summary.runs[key]
+                rec.update({k: v for k, v in res.items() if k != "run_dir"}, finished=now())
+                if res.get("status") != "done":
+                    rec["status"] = "failed"
+                events.finished(key, res)
+            events.polled(summary)
+            if changed or time.monotonic() - last_write > WRITE_EVERY_S:
+                summary.write()
+                last_write = time.monotonic()
+    except KeyboardInterrupt:
+        backend.stop()
+        for rec in summary.runs.values():
+            if rec["status"] in ("running", "queued"):
+                rec["status"] = "interrupted"
+        summary.write()
+        backend.close()
+        raise
+    finally:
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
+    backend.close()
+    summary.write()
+
+
+def _term_as_interrupt():
+    """SIGTERM (a scheduler's or `kill`'s stop) ends the sweep as Ctrl-C does: running runs are recorded as
+    interrupted, not left "running". Returns the previous handler (None off the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, stop)
