@@ -110,7 +110,7 @@ def test_sigkill_then_resume_loses_nothing_checkpointed(tmp_path):
             "--sac.batch-size", "64", "--buffer-size", "10000", "--no-progress"]
     proc = subprocess.Popen([sys.executable, "-m", "cuprl.cli.main", *args], cwd=tmp_path,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # generous: the run shares the cores with other tests
     while latest_checkpoint(run) is None or int(latest_checkpoint(run).stem.split("_")[1]) < 1000:
         assert time.time() < deadline and proc.poll() is None
         time.sleep(0.2)

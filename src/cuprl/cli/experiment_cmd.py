@@ -154,7 +154,7 @@ def run(args: ExperimentArgs) -> int:
 
     console = Console(stderr=True, soft_wrap=True)
     summary = run_sweep(runs, backend=args.backend, workers=args.workers, address=args.address,
-                        gpus_per_run=args.gpus_per_run, ea=not args.no_ea, console=console)
+                        gpus_per_run=args.gpus_per_run, ea=args.ea, console=console)
     if summary.failed:
         console.print(f"{len(summary.failed)} run(s) failed or were refused (errors in {summary.status_path}); "
                       "rerunning the same command retries failed runs", highlight=False)
