@@ -37,7 +37,7 @@ class DemoConfig:
 
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
-    steps: int = 20_000
+    steps: int = 40_000
     seeds: int = 3
     seed_start: int = 0
     preset: str = "cpu"
