@@ -51,6 +51,8 @@ def test_sac_solves_dense_point_goal(tmp_path):
     assert read_metrics(tmp_path / "sac")[-1]["eval/success_rate"] >= 0.8
 
 
+# Both sparse-task tests compare against the same SAC curves (cached per process): one xdist worker.
+@pytest.mark.xdist_group("point-goal-sparse")
 def test_cup_with_useful_source_learns_faster_than_sac(root):
     cup = np.mean([_success_curve("cup-useful", s, root) for s in SEEDS], axis=0)
     sac = np.mean([_success_curve("sac", s, root) for s in SEEDS], axis=0)
@@ -59,6 +61,7 @@ def test_cup_with_useful_source_learns_faster_than_sac(root):
     assert cup[-1] >= 0.9
 
 
+@pytest.mark.xdist_group("point-goal-sparse")
 def test_cup_with_random_sources_stays_close_to_sac(root):
     cup = np.mean([_success_curve("cup-random", s, root) for s in SEEDS], axis=0)
     sac = np.mean([_success_curve("sac", s, root) for s in SEEDS], axis=0)

@@ -31,8 +31,6 @@ class ReportArgs:
     """bootstrap resamples for the aggregate CIs"""
     seed: int = 0
     """bootstrap seed"""
-    rliable: bool = True
-    """use rliable's aggregate statistics when it is installed (--no-rliable: cuprl's numpy bootstrap)"""
 
     def validate(self) -> None:
         if not self.dirs:
@@ -48,6 +46,5 @@ def main(argv: Sequence[str]) -> int:
 def run(args: ReportArgs) -> int:
     from cuprl.experiments.paper_report import build_report
 
-    build_report(list(args.dirs), args.out, reference=args.reference, reps=args.reps, use_rliable=args.rliable,
-                 seed=args.seed)
+    build_report(list(args.dirs), args.out, reference=args.reference, reps=args.reps, seed=args.seed)
     return 0

@@ -61,11 +61,10 @@ __all__ = [
 
 
 def build_report(dirs: Sequence[str | Path], out: str | Path, reference: str | None = None, reps: int = 2_000,
-                 use_rliable: bool = True, seed: int = 0, console: Console | None = None) -> Path:
+                 seed: int = 0, console: Console | None = None) -> Path:
     """Write every figure, report.md and summary.json for the runs under `dirs` into `out`.
 
-    `use_rliable` is accepted for the callers that still pass it and changes nothing: the statistics
-    are always `cuprl.experiments.stats` (one path, installed everywhere).
+    The statistics are always `cuprl.experiments.stats` (one path, installed everywhere).
     """
     from rich.console import Console
 
