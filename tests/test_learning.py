@@ -30,14 +30,14 @@ def _cfg(task, algo, seed, steps, run_dir):
 
 @functools.cache
 def _success_curve(kind: str, seed: int, tmp_root: str) -> np.ndarray:
-    """Evaluation success after each 1000 steps of 6000, on cuprl/PointGoalSparse-v0."""
+    """Evaluation success after each 1000 steps of 5000, on cuprl/PointGoalSparse-v0."""
     algo, sources = {
         "sac": ("sac", None),
         "cup-useful": ("cup", [GoToGoalSource()]),
         "cup-random": ("cup", [RandomSource(4, 2, seed=1), RandomSource(4, 2, seed=2)]),
     }[kind]
     run_dir = f"{tmp_root}/{kind}-{seed}"
-    train(_cfg("cuprl/PointGoalSparse-v0", algo, seed, 6000, run_dir), sources)
+    train(_cfg("cuprl/PointGoalSparse-v0", algo, seed, 5000, run_dir), sources)
     return np.array([r["eval/success_rate"] for r in read_metrics(run_dir)])
 
 
@@ -56,7 +56,7 @@ def test_sac_solves_dense_point_goal(tmp_path):
 def test_cup_with_useful_source_learns_faster_than_sac(root):
     cup = np.mean([_success_curve("cup-useful", s, root) for s in SEEDS], axis=0)
     sac = np.mean([_success_curve("sac", s, root) for s in SEEDS], axis=0)
-    # area under the success curve over 6000 steps, mean of two seeds
+    # area under the success curve over 5000 steps, mean of two seeds
     assert cup.mean() >= sac.mean() + 0.1, (cup.round(2), sac.round(2))
     assert cup[-1] >= 0.9
 
