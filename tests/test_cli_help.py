@@ -95,7 +95,7 @@ def test_top_level_help_lists_every_command_on_one_line():
         assert len(mine) == 1 and c.summary in mine[0] and len(mine[0]) <= 80, (c.name, out)
 
 
-LISTINGS = [["tasks"], ["sources", "list"], ["sources", "show", "zoo:push-v3"]]
+LISTINGS = [["tasks"], ["sources", "list"], ["sources", "show", "zoo:push-v3"], ["experiment", "--list"]]
 
 
 @pytest.mark.parametrize("argv", LISTINGS, ids=" ".join)

@@ -95,8 +95,9 @@ class Experiment:
 
 
 def available_algos() -> tuple[str, ...]:
-    """cup and sac first, then every other algorithm `cuprl.learners.ALGOS` lists right now."""
-    from cuprl.learners import ALGOS
+    """cup and sac first, then every other algorithm `cuprl.registry` lists right now (the registry, not
+    `cuprl.learners`, so that listing the experiments does not import torch)."""
+    from cuprl.registry import ALGOS
 
     return ("cup", "sac") + tuple(a for a in ALGOS if a not in ("cup", "sac"))
 
