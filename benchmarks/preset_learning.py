@@ -18,14 +18,13 @@ RUNS_DIR holds PRESET/sSEED run directories (see benchmarks/results/preset_learn
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from overhead_cup import advance  # the same timed chunk of collect + train (benchmarks/ is on sys.path)
 
 # Each candidate: SAC's network and batch, and env copies per update (2 copies, 1 update per
 # iteration = 0.5 updates per transition).
@@ -52,16 +51,8 @@ def _trainer(name: str, algo: str, tmp: str):
         sac=dataclasses.replace(cfg.sac, hidden=p["hidden"], batch_size=p["batch"]),
     )
     trainer = Trainer(cfg)
-    _advance(trainer, 2000 + 20 * p["num_envs"])
+    advance(trainer, 2000 + 20 * p["num_envs"])
     return trainer
-
-
-def _advance(trainer, steps: int) -> float:
-    t0, target = time.perf_counter(), trainer.step + steps
-    while trainer.step < target:
-        trainer.collect()
-        trainer.train()
-    return time.perf_counter() - t0
 
 
 def time_presets(rounds: int, chunk: int, algos: tuple[str, ...]) -> dict:
@@ -75,7 +66,7 @@ def time_presets(rounds: int, chunk: int, algos: tuple[str, ...]) -> dict:
         loads = []
         for _ in range(rounds):
             for key, trainer in trainers.items():
-                seconds[key] += _advance(trainer, chunk)
+                seconds[key] += advance(trainer, chunk)
             loads.append(Path("/proc/loadavg").read_text().split()[0])
     for (n, a), s in seconds.items():
         rows.setdefault(n, {})[f"{a}_steps_per_s"] = chunk * rounds / s
@@ -84,8 +75,10 @@ def time_presets(rounds: int, chunk: int, algos: tuple[str, ...]) -> dict:
 
 
 def _metrics(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv") as f:
-        return [r for r in csv.DictReader(f) if r.get("eval/success_rate") not in (None, "")]
+    """The evaluated rows of a run's metrics.csv."""
+    from cuprl.training.rundir import read_metrics
+
+    return [r for r in read_metrics(run_dir) if not np.isnan(r.get("eval/success_rate", np.nan))]
 
 
 def steps_to(rows: list[dict], threshold: float) -> float:

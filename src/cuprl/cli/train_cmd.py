@@ -5,7 +5,6 @@ which the trainer runs before it touches the run directory."""
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 from collections.abc import Sequence
 
@@ -88,9 +87,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for w in config_warnings(cfg):
         print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
     summary = train(cfg)
-    success = summary.get("success_rate", float("nan"))
-    # envs without a success flag (Pendulum-v1, ...) report NaN: show what they have, the return
-    shown = "" if math.isnan(success) else f"success {success:.2f}, "
+    from cuprl.training.progress import success_text
+
+    shown = success_text(summary.get("success_rate", float("nan")), ", ")
     print(f"done: {summary['step']} steps, {shown}return {summary.get('return', float('nan')):.1f} -> "
           f"{summary['run_dir']}")
     return 0

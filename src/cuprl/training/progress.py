@@ -15,6 +15,11 @@ from rich.progress import Progress as RichProgress
 from cuprl.config import TrainConfig
 
 
+def success_text(success: float, sep: str) -> str:
+    """`success 0.40` + sep, or nothing for envs without a success flag (Pendulum-v1, ...: NaN), whose
+    lines show what they have, the return."""
+    return "" if math.isnan(success) else f"success {success:.2f}{sep}"
+
 class Progress:
     def __init__(self, cfg: TrainConfig, run_dir: Path, start: int = 0):
         self.cfg, self.run_dir, self.start = cfg, run_dir, start
@@ -75,9 +80,7 @@ class Progress:
             sel = ", ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in row.items() if k.startswith("cup/select/"))
             kl = f" KL {row['cup/kl']:.3g}" if "cup/kl" in row else " (KL not started)"
             extra = f" | EA {row['cup/ea']:.3g} weight {row['cup/weight']:.3g}{kl} | {sel}"
-        success = row["eval/success_rate"]
-        # envs without a success flag (Pendulum-v1, ...) report NaN: show what they have, the return
-        shown = f"success {success:.2f}  " if not math.isnan(success) else ""
+        shown = success_text(row["eval/success_rate"], "  ")
         self.console.print(
             f"step {int(row['step']):>8}  {shown}return {row['eval/return']:8.1f}  "
             f"{row['steps_per_s']:.0f} steps/s{extra}", highlight=False)
