@@ -36,6 +36,18 @@ def test_same_seed_identical_episodes_and_distinct_seeds_differ():
     assert not np.allclose(rollout(5), rollout(6))
 
 
+@pytest.mark.parametrize("task", ["Pendulum-v1", "cuprl/PointGoal-v0"])
+def test_gymnasium_env_is_seeded_by_make_env_for_unseeded_resets(task):
+    # The zoo builders reset without a seed; before make_env seeded Gymnasium envs, these episodes
+    # came from OS entropy and differed on every run.
+    def starts(seed):
+        env = make_env(task, seed)
+        return np.stack([env.reset()[0] for _ in range(3)])
+
+    np.testing.assert_array_equal(starts(4), starts(4))
+    assert not np.allclose(starts(4), starts(5))
+
+
 def test_pool_copies_get_distinct_goals():
     pool = EnvPool("push-v3", [11, 12, 13])
     goals = pool.reset()[:, -3:]

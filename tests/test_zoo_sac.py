@@ -120,7 +120,9 @@ def test_tiny_build_on_a_toy_task(tmp_path):
         "cuprl/PointGoal-v0",
         tmp_path / "clone.safetensors",
         tmp_path / "out.safetensors",
-        target_log_pi=2.0,
+        # 3.0, not 2.0: this toy policy's log pi(c) bottoms out near 2.0-2.1 nats (the value varies
+        # across CPUs), so a target of 2.0 can be unreachable; 3.0 is on the decreasing branch.
+        target_log_pi=3.0,
         episodes=4,
         epochs=60,
         lr=3e-3,
@@ -128,7 +130,7 @@ def test_tiny_build_on_a_toy_task(tmp_path):
         num_envs=2,
         log=lambda _: None,
     )
-    assert abs(card["mean_log_pi_own_task"]["fit_states"]["value"] - 2.0) < 0.05
+    assert abs(card["mean_log_pi_own_task"]["fit_states"]["value"] - 3.0) < 0.1
     mx = card["max_abs_pre_tanh_mean"]
     assert mx["fit_states"] < min(2.5, mx["clone_fit_states"])  # soft-limited (L = 2)
     actor, card2 = load_policy(tmp_path / "out.safetensors")

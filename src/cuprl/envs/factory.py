@@ -106,13 +106,19 @@ def make_env(
     Meta-World tasks draw goal and object positions afresh at every reset (the paper's protocol),
     from a generator seeded by `seed`: the same seed gives bit-identical episode sequences.
     Episodes end by truncation at 500 steps; `info["success"]` is Meta-World's success flag.
-    Other tasks are `gymnasium.make(task)`, seeded at their first reset by `EnvPool`.
+    Other tasks are `gymnasium.make(task)`, reset once here with `seed` (and the action space seeded)
+    so a caller that resets without a seed still gets the seed's episodes; `EnvPool` reseeds them
+    identically at its first reset.
     """
     validate_task(task)
     if not is_metaworld_task(task):
         env = gym.make(task, render_mode=render_mode)
         if not isinstance(env.action_space, gym.spaces.Box):
             raise CuprlError(f"task {task!r} has action space {env.action_space}; cuprl needs a Box (continuous)")
+        # Why: Gymnasium envs draw from an OS-entropy generator until their first seeded reset, so the
+        # zoo builders' and analyses' unseeded resets gave different states on every run.
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
         return env
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
