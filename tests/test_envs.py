@@ -95,3 +95,37 @@ def test_restore_mid_episode_replays_exactly(task):
         ra, rb = a.step(act), b.step(act)
         np.testing.assert_array_equal(ra[0], rb[0])
         np.testing.assert_array_equal(ra[1], rb[1])
+
+
+def _linear_policy(obs_dim, act_dim, seed=0):
+    w = np.random.default_rng(seed).normal(0, 1.0, (obs_dim, act_dim))
+    return lambda obs: np.tanh(obs @ w)
+
+
+@pytest.mark.parametrize("task", ["hammer-v3", "pick-place-wall-v3", "Pendulum-v1"])
+def test_rewound_evaluator_replays_a_fresh_pools_episodes(task):
+    # The run's evaluator is built once and rewound; every evaluation must equal a fresh build's.
+    from cuprl.training.evaluate import Evaluator, evaluate
+
+    obs_dim = make_env(task, 0).observation_space.shape[0]
+    act_dim = make_env(task, 0).action_space.shape[0]
+    fresh = [evaluate(_linear_policy(obs_dim, act_dim, k), task, 3, episodes=2) for k in range(2)]
+    evaluator = Evaluator(task, 3, episodes=2)
+    for k in (0, 1, 0):  # the later calls run on a rewound, dirty pool
+        again = evaluator(_linear_policy(obs_dim, act_dim, k))
+        np.testing.assert_array_equal(again.returns, fresh[k].returns)
+        np.testing.assert_array_equal(again.successes, fresh[k].successes)  # nan == nan here
+    assert evaluator.rebuilds == 0
+    evaluator.close()
+
+
+def test_evaluator_rebuilds_when_a_rewind_does_not_reproduce_the_first_layout():
+    from cuprl.training.evaluate import Evaluator, evaluate
+
+    policy = _linear_policy(39, 4)
+    evaluator = Evaluator("reach-v3", 1, episodes=2)
+    evaluator(policy)
+    evaluator.pool._built_rng_state = [np.random.default_rng(99).bit_generator.state] * 2  # a rewind that drifts
+    assert evaluator(policy).returns == evaluate(policy, "reach-v3", 1, episodes=2).returns
+    assert evaluator.rebuilds == 1
+    evaluator.close()

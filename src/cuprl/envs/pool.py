@@ -59,6 +59,7 @@ class EnvPool:
         self._ep_rng_state: list[dict | None] = [None] * n  # None: episode began with the seeding reset
         self._ep_actions: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._obs: np.ndarray | None = None
+        self._built_rng_state = [env.unwrapped.np_random.bit_generator.state for env in self.envs]
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -86,6 +87,14 @@ class EnvPool:
     def reset(self) -> np.ndarray:
         self._obs = np.stack([self._reset_one(i, first=True) for i in range(len(self.envs))])
         return self._obs.copy()
+
+    def rewind(self) -> np.ndarray:
+        """Reset as a freshly built pool with these seeds would: each copy's random generator goes
+        back to its state after construction (Meta-World draws every layout from it; Gymnasium envs
+        are reseeded by the first reset anyway). Returns the first observations."""
+        for env, state in zip(self.envs, self._built_rng_state, strict=True):
+            env.unwrapped.np_random.bit_generator.state = state
+        return self.reset()
 
     def to_env_action(self, actions: np.ndarray) -> np.ndarray:
         return self._low + (np.clip(actions, -1.0, 1.0) + 1.0) * 0.5 * (self._high - self._low)

@@ -27,6 +27,64 @@ class EvalResult:
     successes: list[float]
 
 
+class Evaluator:
+    """One run's evaluation env copies, built once and rewound before every evaluation.
+
+    Why: building 10 MuJoCo envs took about half of each Meta-World evaluation (1.9 s of 3.7 s on
+    hammer-v3). A rewound pool starts the same episodes as a fresh one (`EnvPool.rewind`); as a
+    guard, the first observations of every evaluation are compared with the first one's, and the
+    pool is rebuilt if a task's reset ever depended on its history.
+    """
+
+    def __init__(self, task: str, seed: int, episodes: int, *, fixed_goals: bool = False):
+        self.task, self.episodes, self.fixed_goals = task, episodes, fixed_goals
+        self.seeds = [derive_seed(seed, EVAL_TAG, i) for i in range(max(1, min(episodes, MAX_PARALLEL_EVAL_ENVS)))]
+        self.pool: EnvPool | None = None
+        self._first_obs: np.ndarray | None = None
+        self.rebuilds = 0  # times the guard found a rewind that did not reproduce the first layout
+
+    def _start(self) -> np.ndarray:
+        if self.pool is None:
+            self.pool = EnvPool(self.task, self.seeds, fixed_goals=self.fixed_goals)
+            obs = self.pool.reset()
+        else:
+            obs = self.pool.rewind()
+        if self._first_obs is None:
+            self._first_obs = obs.copy()
+        elif not np.array_equal(obs, self._first_obs):
+            self.close()
+            self.rebuilds += 1
+            self.pool = EnvPool(self.task, self.seeds, fixed_goals=self.fixed_goals)
+            obs = self.pool.reset()
+        return obs
+
+    def __call__(self, policy: Callable[[np.ndarray], np.ndarray]) -> EvalResult:
+        """Run `episodes` episodes of `policy`, batched over the env copies."""
+        obs = self._start()
+        assert self.pool is not None
+        returns: list[float] = []
+        successes: list[float] = []
+        observe_done = getattr(policy, "observe_done", None)  # a policy with per-episode state (HAAR's hierarchy)
+        while len(returns) < self.episodes:
+            _, _, terminated, truncated, obs, finished = self.pool.step(policy(obs))
+            if observe_done is not None:
+                observe_done(np.logical_or(terminated, truncated))
+            for ep in finished[: self.episodes - len(returns)]:
+                returns.append(float(ep.ret))
+                successes.append(float(ep.success))
+        return EvalResult(
+            success_rate=float(np.mean(successes)) if not np.isnan(successes).all() else float("nan"),
+            mean_return=float(np.mean(returns)),
+            returns=returns,
+            successes=successes,
+        )
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+
 def evaluate(
     policy: Callable[[np.ndarray], np.ndarray],
     task: str,
@@ -35,26 +93,9 @@ def evaluate(
     *,
     fixed_goals: bool = False,
 ) -> EvalResult:
-    """Run `episodes` episodes of `policy` (batched over up to 10 env copies)."""
-    n_envs = max(1, min(episodes, MAX_PARALLEL_EVAL_ENVS))
-    pool = EnvPool(task, [derive_seed(seed, EVAL_TAG, i) for i in range(n_envs)], fixed_goals=fixed_goals)
-    returns: list[float] = []
-    successes: list[float] = []
-    obs = pool.reset()
-    observe_done = getattr(policy, "observe_done", None)  # a policy with per-episode state (HAAR's hierarchy)
+    """Run `episodes` episodes of `policy` once (batched over up to 10 env copies built for it)."""
+    evaluator = Evaluator(task, seed, episodes, fixed_goals=fixed_goals)
     try:
-        while len(returns) < episodes:
-            _, _, terminated, truncated, obs, finished = pool.step(policy(obs))
-            if observe_done is not None:
-                observe_done(np.logical_or(terminated, truncated))
-            for ep in finished[: episodes - len(returns)]:
-                returns.append(float(ep.ret))
-                successes.append(float(ep.success))
+        return evaluator(policy)
     finally:
-        pool.close()
-    return EvalResult(
-        success_rate=float(np.mean(successes)) if not np.isnan(successes).all() else float("nan"),
-        mean_return=float(np.mean(returns)),
-        returns=returns,
-        successes=successes,
-    )
+        evaluator.close()

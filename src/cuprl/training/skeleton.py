@@ -29,7 +29,7 @@ from cuprl.errors import CuprlError
 from cuprl.policies.export import save_policy
 from cuprl.registry import method
 from cuprl.sources.base import SourcePolicy
-from cuprl.training.evaluate import evaluate
+from cuprl.training.evaluate import Evaluator
 from cuprl.training.rundir import (
     MetricsCSV,
     check_resume_steps,
@@ -154,6 +154,7 @@ class RunSkeleton:
         self.step, self.next_eval, self.next_checkpoint = 0, cfg.eval_every, self.checkpoint_every
         self.elapsed, self.train_time = 0.0, 0.0
         self.last_eval: dict[str, float] = {}
+        self.evaluator: Evaluator | None = None  # built at the first evaluation, rewound for each later one
         self.recent_episodes: list[dict[str, float]] = []
         self.obs: np.ndarray | None = None
         if cfg.resume and latest_checkpoint(self.run_dir) is not None:
@@ -274,7 +275,11 @@ class RunSkeleton:
     def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
         self.check_accumulated()
         cfg = self.cfg
-        result = evaluate(self.eval_policy(), cfg.task, cfg.seed, cfg.eval_episodes, fixed_goals=cfg.fixed_goals)
+        if self.evaluator is None or self.evaluator.episodes != cfg.eval_episodes:
+            if self.evaluator is not None:
+                self.evaluator.close()
+            self.evaluator = Evaluator(cfg.task, cfg.seed, cfg.eval_episodes, fixed_goals=cfg.fixed_goals)
+        result = self.evaluator(self.eval_policy())
         row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
         row.update(self.interval_means())
         row["num_updates"] = self.learner.num_updates
@@ -347,5 +352,7 @@ class RunSkeleton:
                 self.save()
         self.export_policy()
         self.pool.close()
+        if self.evaluator is not None:
+            self.evaluator.close()
         self.tb.close()
         return {"run_dir": str(self.run_dir), "step": self.step, **self.last_eval}
