@@ -46,8 +46,8 @@ class DemoArgs:
     """env steps between evaluations"""
     eval_episodes: int = _D.eval_episodes
     """episodes per evaluation"""
-    workers: Annotated[int | None, hint("every run at once, at most max(8, cores)", "INT")] = None
-    """runs at once (on fewer cores they share them evenly and end together)"""
+    workers: Annotated[int, hint("the CPU cores, at most 8")] = _D.workers
+    """parallel runs"""
     out: Annotated[str, hint(metavar="DIR")] = _D.out
     """report folder"""
     guided_exploration: Annotated[float | None, hint("the preset's", "FLOAT")] = None
@@ -58,10 +58,8 @@ class DemoArgs:
     """record a video of the final CUP policy (--no-video skips it)"""
 
     def validate(self) -> None:
-        for name in ("steps", "seeds", "eval_every", "eval_episodes"):
+        for name in ("steps", "seeds", "eval_every", "eval_episodes", "workers"):
             check_positive_int(name, getattr(self, name))
-        if self.workers is not None:
-            check_positive_int("workers", self.workers)
         check_seed("seed_start", self.seed_start)
         if self.guided_exploration is not None:
             check_range("guided_exploration", self.guided_exploration, 0.0, 1.0)

@@ -37,7 +37,8 @@ class DemoConfig:
 
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
-    steps: int = 40_000
+    steps: int = 37_500
+    """37.5k: 20 min on an idle 2-core CPU (40k took 20:00-20:02, benchmarks/results/demo_hammer/)"""
     seeds: int = 3
     seed_start: int = 0
     preset: str = "cpu"
@@ -45,8 +46,7 @@ class DemoConfig:
     out: str = "demo"
     eval_every: int = 2_500
     eval_episodes: int = 10
-    workers: int | None = None
-    """runs at once; None: every run at once (`default_workers`)"""
+    workers: int = field(default_factory=lambda: max(1, min(os.cpu_count() or 1, 8)))
     video: bool = True
     cup_overrides: dict = field(default_factory=dict)
     """CUPConfig fields to change from the preset (e.g. {"guided_exploration": 0.5})"""
@@ -55,14 +55,6 @@ class DemoConfig:
 
     def seed_list(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.seeds))
-
-
-def default_workers(n_runs: int) -> int:
-    """Every run at once, at most max(8, cores). Why: with 3 CUP and 3 SAC runs on 2 cores, two
-    workers leave one core idle while the last run finishes alone (2 min of a 20-min demo); runs
-    that share the cores evenly end together. Each run is single-threaded and deterministic, so the
-    results do not depend on how many run beside it."""
-    return max(1, min(n_runs, max(8, os.cpu_count() or 1)))
 
 
 def demo_runs(demo: DemoConfig) -> list[RunSpec]:
@@ -99,15 +91,13 @@ def run_demo(demo: DemoConfig) -> Path:
         validate_train_config(r.config)
     out = Path(demo.out)
     console = Console(stderr=True, soft_wrap=True)
-    workers = demo.workers or default_workers(len(runs))
-    demo = dataclasses.replace(demo, workers=workers)  # demo.json records the number used
     cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
     console.print(f"cuprl demo: CUP vs SAC on {demo.target}, sources {', '.join(demo.sources)}, {demo.steps} env "
-                  f"steps x seeds {demo.seed_list()}, evaluation every {demo.eval_every} steps, {workers} "
+                  f"steps x seeds {demo.seed_list()}, evaluation every {demo.eval_every} steps, {demo.workers} "
                   f"worker processes -> {out}/", highlight=False)
     console.print(f"  CUP: {cup_settings(cup_cfg)}", highlight=False)
     t0 = time.time()
-    summary = run_sweep(runs, workers=workers, ea=True, console=console)
+    summary = run_sweep(runs, workers=demo.workers, ea=True, console=console)
     failed = {k: r.get("error") for k, r in summary.runs.items() if r["status"] == "failed"}
     if failed:
         raise CuprlError("; ".join(f"{k}: {e}" for k, e in failed.items()))
