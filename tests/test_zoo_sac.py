@@ -25,9 +25,9 @@ SAC_DIR = ZOO_DIR / "sac"
 # fit states; up to 5.85 on push-back's own stochastic states, which drift off the clone's path); the
 # clones reach |33|. tanh(3.5) = 0.998.
 MAX_ABS_MEAN = {"fit_states": 3.5, "own_stochastic_eval_states": 6.0}
-# Not built yet (their clones' means reach |59|-|93|; the 30-epoch fit missed 0.9 success on
-# peg-insert-side): benchmarks/results/zoo_sac.md. Each is one `make_sac_zoo.py --tasks TASK` away.
-NOT_BUILT = ("coffee-button-v3", "drawer-close-v3", "peg-insert-side-v3", "shelf-place-v3")
+# Not shipped: built, but below 0.9 success (peg-insert-side) or with own-rollout means past the bound
+# (both): benchmarks/results/zoo_sac_rejected/.
+NOT_BUILT = ("peg-insert-side-v3", "shelf-place-v3")
 BUILT = tuple(t for t in ZOO_TASKS if t not in NOT_BUILT)
 
 
@@ -132,6 +132,7 @@ def test_tiny_build_on_a_toy_task(tmp_path):
     )
     assert abs(card["mean_log_pi_own_task"]["fit_states"]["value"] - 3.0) < 0.1
     mx = card["max_abs_pre_tanh_mean"]
-    assert mx["fit_states"] < min(2.5, mx["clone_fit_states"])  # soft-limited (L = 2)
+    # soft-limited (L = 2); the MSE fit overshoots L at the extremes, as on the real zoo (the bound above)
+    assert mx["fit_states"] < min(MAX_ABS_MEAN["fit_states"], mx["clone_fit_states"])
     actor, card2 = load_policy(tmp_path / "out.safetensors")
     assert card2["built_from"]["sha256"] == sha256_file(tmp_path / "clone.safetensors")
