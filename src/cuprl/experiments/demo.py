@@ -38,7 +38,7 @@ class DemoConfig:
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
     steps: int = 37_500
-    """37.5k: 20 min on an idle 2-core CPU (40k took 20:00-20:02, benchmarks/results/demo_hammer/)"""
+    """37.5k: 20 min on an idle 2-core CPU (40k took 19:59-20:02, benchmarks/results/demo_hammer_40k/)"""
     seeds: int = 3
     seed_start: int = 0
     preset: str = "cpu"

@@ -43,19 +43,18 @@ class Evaluator:
         self._first_obs: np.ndarray | None = None
         self.rebuilds = 0  # times the guard found a rewind that did not reproduce the first layout
 
+    def _build(self) -> np.ndarray:
+        self.pool = EnvPool(self.task, self.seeds, fixed_goals=self.fixed_goals)
+        return self.pool.reset()
+
     def _start(self) -> np.ndarray:
-        if self.pool is None:
-            self.pool = EnvPool(self.task, self.seeds, fixed_goals=self.fixed_goals)
-            obs = self.pool.reset()
-        else:
-            obs = self.pool.rewind()
+        obs = self._build() if self.pool is None else self.pool.rewind()
         if self._first_obs is None:
             self._first_obs = obs.copy()
         elif not np.array_equal(obs, self._first_obs):
             self.close()
             self.rebuilds += 1
-            self.pool = EnvPool(self.task, self.seeds, fixed_goals=self.fixed_goals)
-            obs = self.pool.reset()
+            obs = self._build()
         return obs
 
     def __call__(self, policy: Callable[[np.ndarray], np.ndarray]) -> EvalResult:

@@ -275,9 +275,7 @@ class RunSkeleton:
     def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
         self.check_accumulated()
         cfg = self.cfg
-        if self.evaluator is None or self.evaluator.episodes != cfg.eval_episodes:
-            if self.evaluator is not None:
-                self.evaluator.close()
+        if self.evaluator is None:  # cfg is final by now (a resume's changes were applied in __init__)
             self.evaluator = Evaluator(cfg.task, cfg.seed, cfg.eval_episodes, fixed_goals=cfg.fixed_goals)
         result = self.evaluator(self.eval_policy())
         row = eval_row(self.step, result, self.elapsed, interval_steps, interval_time, self.recent_episodes)
