@@ -107,8 +107,9 @@ def test_rewound_evaluator_replays_a_fresh_pools_episodes(task):
     # The run's evaluator is built once and rewound; every evaluation must equal a fresh build's.
     from cuprl.training.evaluate import Evaluator, evaluate
 
-    obs_dim = make_env(task, 0).observation_space.shape[0]
-    act_dim = make_env(task, 0).action_space.shape[0]
+    env = make_env(task, 0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
     fresh = [evaluate(_linear_policy(obs_dim, act_dim, k), task, 3, episodes=2) for k in range(2)]
     evaluator = Evaluator(task, 3, episodes=2)
     for k in (0, 1, 0):  # the later calls run on a rewound, dirty pool
