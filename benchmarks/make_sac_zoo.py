@@ -34,10 +34,12 @@ SAC_ZOO_DIR = ZOO_DIR / "sac"
 RESULTS = Path(__file__).resolve().parent / "results"
 # Per-task overrides of make_sac_like_policy's knobs (limit, log_std, epochs, lr). peg-insert-side and
 # shelf-place: clones with pre-tanh means up to |93| and |59|; 30 epochs at lr 3e-4 left the mean fit
-# far off (RMSE 0.34 and 0.28 pre-tanh; peg-insert-side then 0.72 deterministic success).
+# far off (RMSE 0.34 and 0.28 pre-tanh; peg-insert-side then 0.72 deterministic success); 150 epochs
+# at 1e-3 fitted the clone's states but the means on the policy's own rollouts reached |18.8| and
+# |8.5| (benchmarks/results/zoo_sac_rejected/), so two DAgger rounds on its own states as well.
 TASK_OVERRIDES: dict[str, dict] = {
-    "peg-insert-side-v3": {"epochs": 150, "lr": 1e-3},
-    "shelf-place-v3": {"epochs": 150, "lr": 1e-3},
+    "peg-insert-side-v3": {"epochs": 150, "lr": 1e-3, "dagger_rounds": 2},
+    "shelf-place-v3": {"epochs": 150, "lr": 1e-3, "dagger_rounds": 2},
 }
 
 
@@ -54,6 +56,7 @@ def write_results() -> None:
             {
                 "task": task,
                 "limit_L": c["limit_L"],
+                "dagger_rounds": c["training"].get("dagger_rounds", 0),
                 "std": round(c["std"], 4),
                 "log_pi_fit": round(lp["fit_states"]["value"], 2),
                 "log_pi_own_rollouts": round(lp["own_stochastic_eval_states"]["value"], 2),
@@ -88,15 +91,19 @@ def write_results() -> None:
         "episodes (held out). The clone's numbers are on the very same states. Success: 50 fresh-goal",
         "500-step episodes, the zoo's evaluation episodes (same env seeds), success at any step;",
         "`det` acts with tanh(mean), `stoch` with sampled actions. max |mean|: largest |pre-tanh mean|",
-        "on the own states (clone: on the fit states).",
+        "on the own states (clone: on the fit states). DAgger: rounds in which the SAC-like policy's own",
+        "stochastic states (30 episodes each, env seeds apart from the evaluation's) were labelled with the",
+        "clone's soft-limited mean and added to the fit states (peg-insert-side, shelf-place: without them",
+        "their means on their own rollouts reached |18.8| and |8.5|, `zoo_sac_rejected/`).",
         "",
-        "| task | L | std | log pi fit | log pi own | clone log pi fit | clone log pi own "
+        "| task | L | DAgger | std | log pi fit | log pi own | clone log pi fit | clone log pi own "
         "| max abs mean | clone max abs mean | success det | success stoch | clone success det | build (s) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {r['limit_L']} | {r['std']:.3f} | {r['log_pi_fit']:.2f} | {r['log_pi_own_rollouts']:.2f} "
+            f"| {r['task']} | {r['limit_L']} | {r['dagger_rounds']} | {r['std']:.3f} | {r['log_pi_fit']:.2f} "
+            f"| {r['log_pi_own_rollouts']:.2f} "
             f"| {r['clone_log_pi_fit']:.2f} | {r['clone_log_pi_own_rollouts']:.2f} | {r['max_abs_mean']:.2f} "
             f"| {r['clone_max_abs_mean']:.1f} | {r['success_det']:.2f} | {r['success_stoch']:.2f} "
             f"| {r['clone_success_det']:.2f} | {r['build_seconds']} |"
@@ -124,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target-log-pi", type=float, default=None, help="default +|A|")
     p.add_argument("--epochs", type=int, default=None, help="epochs of the mean fit (default 30)")
     p.add_argument("--lr", type=float, default=None, help="Adam lr of the mean fit (default 3e-4)")
+    p.add_argument("--dagger-rounds", type=int, default=None,
+                   help="refits on the SAC-like policy's own stochastic states (default 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=SAC_ZOO_DIR)
     p.add_argument("--report", action="store_true", help="build nothing, only rewrite the results")
@@ -133,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         for task in args.tasks:
             knobs = {"limit": 2.0, **TASK_OVERRIDES.get(task, {})}
-            for name in ("limit", "log_std", "target_log_pi", "epochs", "lr"):
+            for name in ("limit", "log_std", "target_log_pi", "epochs", "lr", "dagger_rounds"):
                 if getattr(args, name) is not None:
                     knobs[name] = getattr(args, name)
             cmd = ["python", "benchmarks/make_sac_zoo.py", "--tasks", task, "--seed", str(args.seed)]

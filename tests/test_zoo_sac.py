@@ -25,9 +25,8 @@ SAC_DIR = ZOO_DIR / "sac"
 # fit states; up to 5.85 on push-back's own stochastic states, which drift off the clone's path); the
 # clones reach |33|. tanh(3.5) = 0.998.
 MAX_ABS_MEAN = {"fit_states": 3.5, "own_stochastic_eval_states": 6.0}
-# Not shipped: built, but below 0.9 success (peg-insert-side) or with own-rollout means past the bound
-# (both): benchmarks/results/zoo_sac_rejected/.
-NOT_BUILT = ("peg-insert-side-v3", "shelf-place-v3")
+# Every zoo task has one (peg-insert-side and shelf-place with two DAgger rounds: benchmarks/make_sac_zoo.py).
+NOT_BUILT: tuple[str, ...] = ()
 BUILT = tuple(t for t in ZOO_TASKS if t not in NOT_BUILT)
 
 
@@ -136,3 +135,22 @@ def test_tiny_build_on_a_toy_task(tmp_path):
     assert mx["fit_states"] < min(MAX_ABS_MEAN["fit_states"], mx["clone_fit_states"])
     actor, card2 = load_policy(tmp_path / "out.safetensors")
     assert card2["built_from"]["sha256"] == sha256_file(tmp_path / "clone.safetensors")
+
+
+def test_dagger_round_fits_the_policys_own_states(tmp_path):
+    """A DAgger round adds the SAC-like policy's own stochastic states (labelled by the clone) to the fit
+    set: the card counts them and still meets the target log pi."""
+    torch.manual_seed(0)
+    clone = TanhGaussianActor(4, 2, (16, 16), log_std_min=math.log(0.1))
+    with torch.no_grad():
+        clone.net[-1].weight.mul_(30.0)
+    save_policy(tmp_path / "clone.safetensors", clone, {"name": "toy-clone"})
+    common = dict(target_log_pi=3.0, episodes=2, epochs=20, lr=3e-3, eval_episodes=2, num_envs=2, log=lambda _: None)
+    plain = make_sac_like_policy("cuprl/PointGoal-v0", tmp_path / "clone.safetensors", tmp_path / "a.safetensors",
+                                 **common)
+    dagger = make_sac_like_policy("cuprl/PointGoal-v0", tmp_path / "clone.safetensors", tmp_path / "b.safetensors",
+                                  dagger_rounds=1, **common)
+    n = plain["mean_log_pi_own_task"]["fit_states"]["states"]
+    assert dagger["mean_log_pi_own_task"]["fit_states"]["states"] == 2 * n  # as many own states as first ones
+    assert dagger["training"]["dagger_rounds"] == 1 and "dagger_rounds" not in plain["training"]
+    assert abs(dagger["mean_log_pi_own_task"]["fit_states"]["value"] - 3.0) < 0.1

@@ -24,7 +24,7 @@ class DemoArgs:
     """Train CUP (with the zoo's source policies) and SAC, several seeds each, one process per core, then
     write a report folder: success curves with 95% bootstrap bands across seeds, CUP's selection
     fractions, expected advantages along an episode, the area under the success curve with its interval,
-    P(CUP > SAC), a one-sentence verdict, and a video of a final CUP policy. About 22 min on 2 CPU
+    P(CUP > SAC), a one-sentence verdict, and a video of a final CUP policy. About 19 min on 2 idle CPU
     cores with the defaults. An existing --out folder is continued (finished runs kept, interrupted ones
     resumed). CUP's and SAC's settings are the cpu preset's (cuprl train --help)."""
 

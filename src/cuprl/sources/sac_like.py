@@ -24,7 +24,13 @@ How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clon
    set to weight 0, bias c: exact). c is found by bisection so that the mean exact tanh-Gaussian
    log pi (`tanh_gaussian_log_prob` at sampled actions, fixed noise draws) over the step-1 states
    equals `target_log_pi` (+|A| by default), on the decreasing branch of log pi(c).
-4. Measured and recorded in the card: mean log pi on the fit states and on the new policy's own
+4. Optional DAgger rounds (`dagger_rounds`, 0 by default; used where the clone's means saturate most):
+   the SAC-like policy acts with sampled actions for `episodes` fresh-goal episodes (env seeds
+   derive_seed(seed, 4, round, i), disjoint from the evaluation's), its states are labelled with the
+   clone's soft-limited mean, added to the fit set, and steps 2-3 repeat from the current weights. Why:
+   off the clone's path the fitted mean extrapolates past L (peg-insert-side: |18.8| on its own
+   rollouts after one fit, benchmarks/results/zoo_sac_rejected/); fitting there bounds it.
+5. Measured and recorded in the card: mean log pi on the fit states and on the new policy's own
    stochastic evaluation states, max |pre-tanh mean|, the clone's mean log pi on the same states,
    and success over the zoo's 50 fresh-goal evaluation episodes (`zoo_build.evaluate_actor`, the same
    env seeds) with the deterministic action tanh(mean) and with sampled actions.
@@ -49,6 +55,7 @@ from cuprl.zoo_build import _EVAL_TAG, EPISODE_STEPS, _NullExpert, _rollout, _ve
 
 MADE_BY = "SAC-like reshaping of the zoo's DAgger clone: soft-limited mean, constant std fitted to a target log pi"
 _STATES_TAG = 3  # derive_seed tag of the state-collection envs (zoo_build.py uses 1 and 2)
+_DAGGER_TAG = 4  # derive_seed tag of the DAgger rounds' envs
 
 
 def soft_limit(mean: torch.Tensor, limit: float) -> torch.Tensor:
@@ -145,11 +152,16 @@ def set_constant_log_std(actor: TanhGaussianActor, log_std: float) -> None:
 
 
 def evaluate_stochastic(
-    actor: TanhGaussianActor, task: str, seed: int, episodes: int = 50, num_envs: int = 10
+    actor: TanhGaussianActor, task: str, seed: int, episodes: int = 50, num_envs: int = 10,
+    env_tags: Sequence[int] = (_EVAL_TAG,), generator_seed: int | None = None,
 ) -> tuple[dict[str, float], np.ndarray]:
-    """`zoo_build.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states."""
-    envs = [make_env(task, derive_seed(seed, _EVAL_TAG, i)) for i in range(min(num_envs, episodes))]
-    gen = torch.Generator().manual_seed(seed)
+    """`zoo_build.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states.
+
+    Other `env_tags` give other episodes (env seeds derive_seed(seed, *env_tags, i)); the actions'
+    torch generator is seeded with `generator_seed` (default `seed`).
+    """
+    envs = [make_env(task, derive_seed(seed, *env_tags, i)) for i in range(min(num_envs, episodes))]
+    gen = torch.Generator().manual_seed(seed if generator_seed is None else generator_seed)
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -178,6 +190,7 @@ def make_sac_like_policy(
     lr: float = 3e-4,
     eval_episodes: int = 50,
     num_envs: int = 10,
+    dagger_rounds: int = 0,
     command: str | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
@@ -210,11 +223,30 @@ def make_sac_like_policy(
         mean = actor(obs)[0]
         act_err = float((torch.tanh(mean) - torch.tanh(clone_mean)).abs().mean())
     log(f"{stamp()} mean fitted: pre-tanh RMSE {rmse:.3f}, mean |action - clone action| {act_err:.3f}")
+    fixed_log_std = log_std
     if log_std is None:
         log_std, _ = calibrate_log_std(mean, target_log_pi)
     set_constant_log_std(actor, log_std)
+    for r in range(dagger_rounds):
+        _, new_np = evaluate_stochastic(actor, task, seed, episodes, num_envs, env_tags=(_DAGGER_TAG, r),
+                                         generator_seed=derive_seed(seed, _DAGGER_TAG, r))
+        new_obs = torch.from_numpy(new_np)
+        with torch.no_grad():
+            new_target = soft_limit(clone(new_obs)[0], limit)
+            before = float(actor(new_obs)[0].abs().max())
+        obs, target = torch.cat([obs, new_obs]), torch.cat([target, new_target])
+        rmse = fit_mean(actor, obs, target, epochs, lr, derive_seed(seed, _DAGGER_TAG, r))
+        with torch.no_grad():
+            mean = actor(obs)[0]
+        log_std = fixed_log_std if fixed_log_std is not None else calibrate_log_std(mean, target_log_pi)[0]
+        set_constant_log_std(actor, log_std)
+        log(f"{stamp()} DAgger round {r + 1}: +{len(new_obs)} own states (max |mean| there {before:.1f} before "
+            f"the refit), pre-tanh RMSE {rmse:.3f}")
     with torch.no_grad():
         mean, ls = actor(obs)
+        if dagger_rounds:  # the card's clone numbers on the same (grown) fit set
+            clone_mean, clone_log_std = clone(obs)
+            act_err = float((torch.tanh(mean) - torch.tanh(clone_mean)).abs().mean())
     lp_fit = mean_log_pi(mean, ls)
     lp_clone = mean_log_pi(clone_mean, clone_log_std)
     log(
@@ -275,6 +307,10 @@ def make_sac_like_policy(
             "loss": "MSE(pre-tanh mean, L * tanh(clone mean / L))",
             "mean_rmse": rmse,
             "mean_abs_action_change": act_err,
+            **({"dagger_rounds": dagger_rounds,
+                "dagger_env_seeds": f"derive_seed({seed}, {_DAGGER_TAG}, round, i) for i < "
+                                    f"{min(num_envs, episodes)}; sampled actions; labels L * tanh(clone mean / L)"}
+               if dagger_rounds else {}),
         },
         "eval": {
             "deterministic": {**ev_det, "env_seeds": seeds},
