@@ -58,6 +58,9 @@ def test_analyze_ea_writes_csv_and_png(tmp_path):
     train(cup_cfg(tmp_path / "r", steps=500, sources=("random:1", "random:2")))
     rows = ea_along_episode(tmp_path / "r", num_samples=4)
     assert len(rows) == 50 and {"step", "value", "ea/random1", "ea/random2"} <= set(rows[0])
+    torch.manual_seed(123)  # the scoring samples come from their own seeded generator, not the global RNG
+    assert ea_along_episode(tmp_path / "r", num_samples=4) == rows
+    assert ea_along_episode(tmp_path / "r", seed=2, num_samples=4) != rows
     csv_path, png_path = write_ea(rows, tmp_path / "out")
     assert csv_path.stat().st_size > 0 and png_path.stat().st_size > 0
 

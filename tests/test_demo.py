@@ -5,34 +5,40 @@ import os
 import subprocess
 import sys
 
+from cuprl.cli.main import main
 from cuprl.experiments.verdict import compare, success_auc
 
 ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "600",
         "--eval-every", "300", "--eval-episodes", "1", "--seeds", "2"]
+VIDEO_SIZE = 48  # offscreen rendering is software here: ~0.1 s a frame at the default 256, 126 frames
 
 
 def test_demo_tiny_budget_writes_the_report_and_verdict(tmp_path):
     out = tmp_path / "demo"
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    r = subprocess.run([sys.executable, "-m", "cuprl.cli.main", *ARGS, "--out", str(out)],
-                       capture_output=True, text=True, timeout=600, env=env)
+    r = subprocess.run([sys.executable, "-m", "cuprl.cli.main", *ARGS, "--out", str(out),
+                        "--video-size", str(VIDEO_SIZE)], capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     for name in ("success_rate.png", "return.png", "report.md", "summary.json", "demo.json"):
         assert (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
     assert "## Transfer verdict" in report and "area under the success curve" in report
-    assert (out / "cup_final.mp4").exists() or "video: skipped" in report
+    if "video: skipped" not in report:
+        import imageio.v2 as imageio
+
+        frame = imageio.get_reader(out / "cup_final.mp4").get_data(0)
+        assert frame.shape[:2] == (VIDEO_SIZE, VIDEO_SIZE) and frame.std() > 0  # not a blank frame
     for algo in ("cup", "sac"):
         for seed in (0, 1):
             assert (out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}" / "policy.safetensors").exists()
     saved = json.loads((out / "demo.json").read_text())
     assert saved["comparison"]["verdict"] in ("ahead", "behind", "indistinguishable")
     assert len(saved["comparison"]["ref_auc"]) == 2 and "CUP" in r.stderr
-    # a second call finds every run finished, rebuilds the report and keeps the first call's wall time
-    r2 = subprocess.run([sys.executable, "-m", "cuprl.cli.main", *ARGS, "--out", str(out), "--no-video"],
-                        capture_output=True, text=True, timeout=300, env=env)
-    assert r2.returncode == 0, r2.stderr[-2000:]
+    # a second call (in this process: the first one tested the command itself) finds every run finished,
+    # rebuilds the report and keeps the first call's wall time
+    assert main([*ARGS, "--out", str(out), "--no-video"]) == 0
     assert json.loads((out / "demo.json").read_text())["wall_s"] == saved["wall_s"]
+    assert "video: skipped (--no-video)" in (out / "report.md").read_text()
 
 
 def test_demo_bad_source_is_one_line_error(tmp_path):
@@ -55,3 +61,9 @@ def test_verdict_by_hand():
     assert compare("t", "CUP", "SAC", [0.0, 0.0, 0.0], [0.2, 0.3, 0.4], 100).verdict == "behind"
     # ties count 1/2: equal arms give P = 0.5
     assert compare("t", "CUP", "SAC", [0.0, 0.0], [0.0, 0.0], 100).poi == 0.5
+
+
+def test_demo_video_size_out_of_range_is_one_line_error(capsys):
+    assert main(["demo", "--video-size", "481", "--out", "unused"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "cuprl: error: --video-size must be an integer in [16, 480], got 481"

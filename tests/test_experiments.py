@@ -121,19 +121,21 @@ def test_experiment_cli_list_and_dry_run(tmp_path, capsys):
 def test_experiment_cli_trains_a_tiny_grid_end_to_end(tmp_path):
     """The real command, not a dry run: every option reaches the sweep (a wiring slip such as a renamed
     flag would only show here), both runs finish on real Meta-World, and --no-ea skips the EA analysis."""
+    # --eval-episodes 1: the default 10 would be most of this test's time
     import subprocess
     import sys
 
     out = tmp_path / "exp"
     r = subprocess.run([sys.executable, "-m", "cuprl.cli.main", "experiment", "main", "--tasks", "reach-v3",
                         "--methods", "cup,sac", "--seeds", "1", "--steps", "100", "--eval-every", "100",
-                        "--workers", "1", "--no-ea", "--out", str(out)],
+                        "--eval-episodes", "1", "--workers", "1", "--no-ea", "--out", str(out)],
                        capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
     assert r.returncode == 0, r.stderr[-2000:]
     for method in ("cup", "sac"):
         run_dir = out / "main" / "reach-v3" / method / "s0"
         assert [row["step"] for row in read_metrics(run_dir)] == [100.0]
         assert not (run_dir / "analysis").exists()
+        assert json.loads((run_dir / "config.json").read_text())["config"]["eval_episodes"] == 1
     status = json.loads((out / "main" / STATUS_FILE).read_text())
     assert status["runs"] and all(v["status"] == "done" for v in status["runs"].values()), status
 

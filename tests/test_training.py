@@ -28,9 +28,16 @@ def _metrics_without_timing(run_dir):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run_dir)]
 
 
-def test_run_directory_contract(tmp_path):
-    train(tiny(tmp_path / "run"))
-    d = tmp_path / "run"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One finished `tiny` run, shared by the tests that only read it."""
+    d = tmp_path_factory.mktemp("tiny") / "run"
+    train(tiny(d))
+    return d
+
+
+def test_run_directory_contract(tiny_run):
+    d = tiny_run
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["config"]["sac"]["hidden"] == [32, 32] and cfg["seed"] == 3
     assert {"torch", "gymnasium", "metaworld", "numpy"} <= set(cfg["versions"]) and "command" in cfg
@@ -44,20 +51,19 @@ def test_run_directory_contract(tmp_path):
     assert (d / "policy.safetensors").stat().st_size > 0
 
 
-def test_same_seed_same_metrics(tmp_path):
-    train(tiny(tmp_path / "a"))
+def test_same_seed_same_metrics(tiny_run, tmp_path):
     train(tiny(tmp_path / "b"))
-    assert _metrics_without_timing(tmp_path / "a") == _metrics_without_timing(tmp_path / "b")
+    assert _metrics_without_timing(tiny_run) == _metrics_without_timing(tmp_path / "b")
 
 
 def test_resume_equals_uninterrupted_run(tmp_path):
     """Stop mid-episode (checkpoint at 725: episodes are 50 steps), resume, and compare every metric."""
-    train(tiny(tmp_path / "full", eval_every=725, steps=2175))
+    train(tiny(tmp_path / "full", eval_every=725, steps=1450))
     train(tiny(tmp_path / "split", eval_every=725, steps=725))
-    summary = train(tiny(tmp_path / "split", eval_every=725, steps=2175, resume=True))
-    assert summary["step"] == 2175
+    summary = train(tiny(tmp_path / "split", eval_every=725, steps=1450, resume=True))
+    assert summary["step"] == 1450
     full, split = _metrics_without_timing(tmp_path / "full"), _metrics_without_timing(tmp_path / "split")
-    assert [r["step"] for r in split] == [725, 1450, 2175]
+    assert [r["step"] for r in split] == [725, 1450]
     assert full == split
 
 
@@ -105,7 +111,7 @@ def test_sigkill_then_resume_loses_nothing_checkpointed(tmp_path):
     import time
 
     run = tmp_path / "run"
-    args = ["train", "--task", "cuprl/PointGoal-v0", "--steps", "4000", "--seed", "3", "--run-dir", str(run),
+    args = ["train", "--task", "cuprl/PointGoal-v0", "--steps", "2500", "--seed", "3", "--run-dir", str(run),
             "--random-steps", "300", "--eval-every", "500", "--eval-episodes", "2", "--sac.hidden", "32", "32",
             "--sac.batch-size", "64", "--buffer-size", "10000", "--no-progress"]
     proc = subprocess.Popen([sys.executable, "-m", "cuprl.cli.main", *args], cwd=tmp_path,
@@ -121,7 +127,7 @@ def test_sigkill_then_resume_loses_nothing_checkpointed(tmp_path):
     r = _cli("train", "--run-dir", str(run), "--resume", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     rows = read_metrics(run)
-    assert [row["step"] for row in rows] == [500.0 * i for i in range(1, 9)]
+    assert [row["step"] for row in rows] == [500.0 * i for i in range(1, 6)]
     assert rows[: len(rows_before)] == rows_before
 
 

@@ -41,35 +41,56 @@ def load_cup_learner(run_dir: Path) -> tuple[CUPLearner, dict]:
     return learner, saved  # type: ignore[return-value]
 
 
+EA_TAG = 5  # derive_seed tag of the scoring samples' generator
+SCORE_CHUNK = 64  # states per batched scoring call (bounds memory: states x samples x candidates critic inputs)
+
+
 @torch.no_grad()
 def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 32) -> list[dict[str, float]]:
+    """Roll out one deterministic evaluation episode of the run's final policy, then score every state.
+
+    The episode (env seed of the run's first evaluation episode) is played first; the states are then
+    scored in batches of SCORE_CHUNK with Eq. (7)'s `candidate_scores` and a generator seeded from
+    the seed, so the result does not depend on the caller's global torch RNG.
+    """
     learner, saved = load_cup_learner(Path(run_dir))
     cfg = saved["config"]
-    env = make_env(cfg["task"], derive_seed(cfg["seed"] if seed is None else seed, EVAL_TAG, 0),
-                   fixed_goals=cfg.get("fixed_goals", False))
+    seed = cfg["seed"] if seed is None else seed
+    env = make_env(cfg["task"], derive_seed(seed, EVAL_TAG, 0), fixed_goals=cfg.get("fixed_goals", False))
     obs, _ = env.reset()
-    rows: list[dict[str, float]] = []
+    states, outcomes = [], []
     success = 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for t in range(10_000):
-            o = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            src = learner.source_outputs(o)
-            mean, log_std = learner.actor(o)
-            means = torch.cat([src["source_mean"], mean[:, None]], 1)
-            log_stds = torch.cat([src["source_log_std"], log_std[:, None]], 1)
-            scores = candidate_scores(learner.critic_target, o, means, log_stds, learner.alpha, num_samples,
-                                      learner.cup.critic_reduce)[0]
-            row = {"step": t, "value": float(scores[-1])}
-            names = learner.candidate_names[:-1]
-            row.update({f"ea/{name}": float(scores[i] - scores[-1]) for i, name in enumerate(names)})
+        for _ in range(10_000):
+            o = np.asarray(obs, dtype=np.float32)
+            states.append(o)
+            mean, _ = learner.actor(torch.as_tensor(o[None]))
             obs, r, term, trunc, info = env.step(torch.tanh(mean)[0].numpy())
             success = max(success, float(info.get("success", 0.0)))
-            row.update({"reward": float(r), "success_so_far": success})
-            rows.append(row)
+            outcomes.append((float(r), success))
             if term or trunc:
                 break
     env.close()
+    gen = torch.Generator().manual_seed(derive_seed(seed, EA_TAG))
+    all_obs = torch.as_tensor(np.stack(states))
+    scores = []
+    for i in range(0, len(states), SCORE_CHUNK):
+        o = all_obs[i : i + SCORE_CHUNK]
+        src = learner.source_outputs(o)
+        mean, log_std = learner.actor(o)
+        means = torch.cat([src["source_mean"], mean[:, None]], 1)
+        log_stds = torch.cat([src["source_log_std"], log_std[:, None]], 1)
+        scores.append(candidate_scores(learner.critic_target, o, means, log_stds, learner.alpha, num_samples,
+                                       learner.cup.critic_reduce, learner.cup.score_log_prob, gen))
+    score = torch.cat(scores).numpy()
+    names = learner.candidate_names[:-1]
+    rows: list[dict[str, float]] = []
+    for t, (r, success_so_far) in enumerate(outcomes):
+        row = {"step": t, "value": float(score[t, -1])}
+        row.update({f"ea/{name}": float(score[t, i] - score[t, -1]) for i, name in enumerate(names)})
+        row.update({"reward": r, "success_so_far": success_so_far})
+        rows.append(row)
     return rows
 
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from cuprl.cli.common import hint, parse
+from cuprl.errors import CuprlError
 from cuprl.experiments.demo import DemoConfig
 from cuprl.validation import (
     check_device,
@@ -56,11 +57,16 @@ class DemoArgs:
     """SAC's initial temperature for both arms"""
     video: bool = True
     """record a video of the final CUP policy (--no-video skips it)"""
+    video_size: Annotated[int, hint(metavar="PX")] = _D.video_size
+    """video frame width and height in pixels, 16-480 (software rendering costs ~0.1 s a frame at 256)"""
 
     def validate(self) -> None:
         for name in ("steps", "seeds", "eval_every", "eval_episodes", "workers"):
             check_positive_int(name, getattr(self, name))
         check_seed("seed_start", self.seed_start)
+        check_positive_int("video_size", self.video_size, minimum=16)
+        if self.video_size > 480:  # Meta-World's offscreen buffer is 640x480 and the frames are square
+            raise CuprlError(f"--video-size must be an integer in [16, 480], got {self.video_size}")
         if self.guided_exploration is not None:
             check_range("guided_exploration", self.guided_exploration, 0.0, 1.0)
         if self.init_temperature is not None:
@@ -74,7 +80,7 @@ class DemoArgs:
             target=self.target, sources=tuple(s.strip() for s in self.sources.split(",") if s.strip()),
             steps=self.steps, seeds=self.seeds, seed_start=self.seed_start, preset=self.preset,
             device=self.device, out=self.out, eval_every=self.eval_every, eval_episodes=self.eval_episodes,
-            workers=self.workers, video=self.video, cup_overrides=cup, sac_overrides=sac,
+            workers=self.workers, video=self.video, video_size=self.video_size, cup_overrides=cup, sac_overrides=sac,
         )
 
 

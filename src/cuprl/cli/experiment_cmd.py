@@ -47,6 +47,8 @@ class ExperimentArgs:
     """comma-separated method columns to keep (e.g. cup,sac; --dry-run lists them)"""
     eval_every: Annotated[int | None, hint("the preset's", "INT")] = None
     """env steps between evaluations"""
+    eval_episodes: Annotated[int | None, hint("the preset's, 10", "INT")] = None
+    """episodes per evaluation"""
     device: str = "cpu"
     """torch device of every run, e.g. cuda"""
     precision: Annotated[Literal["fp32", "bf16"] | None, hint("the preset's, fp32", "{fp32,bf16}")] = None
@@ -59,7 +61,7 @@ class ExperimentArgs:
     """list the runs and what a sweep would do, train nothing"""
 
     def validate(self) -> None:
-        for name in ("workers", "steps", "seeds", "eval_every"):
+        for name in ("workers", "steps", "seeds", "eval_every", "eval_episodes"):
             if getattr(self, name) is not None:
                 check_positive_int(name, getattr(self, name))
         if self.gpus_per_run is not None:
@@ -132,7 +134,7 @@ def run(args: ExperimentArgs) -> int:
         return 0
     runs = expand(args.name, out=args.out, preset_name=args.preset, steps=args.steps, seeds=args.seeds,
                   device=args.device, precision=args.precision, tasks=_split(args.tasks),
-                  methods=_split(args.methods), eval_every=args.eval_every)
+                  methods=_split(args.methods), eval_every=args.eval_every, eval_episodes=args.eval_episodes)
     if args.dry_run:
         from cuprl.experiments.sweep import plan, stale_status, sweep_root
 

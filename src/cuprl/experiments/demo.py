@@ -48,6 +48,8 @@ class DemoConfig:
     eval_episodes: int = 10
     workers: int = field(default_factory=lambda: max(1, min(os.cpu_count() or 1, 8)))
     video: bool = True
+    video_size: int = 256
+    """frame width and height of the video in pixels"""
     cup_overrides: dict = field(default_factory=dict)
     """CUPConfig fields to change from the preset (e.g. {"guided_exploration": 0.5})"""
     sac_overrides: dict = field(default_factory=dict)
@@ -63,14 +65,14 @@ def demo_runs(demo: DemoConfig) -> list[RunSpec]:
 
     def configure(cfg: TrainConfig) -> TrainConfig:
         return dataclasses.replace(
-            cfg, eval_episodes=demo.eval_episodes, sources=tuple(demo.sources) if cfg.algo != "sac" else (),
+            cfg, sources=tuple(demo.sources) if cfg.algo != "sac" else (),
             cup=dataclasses.replace(cfg.cup, **demo.cup_overrides),
             sac=dataclasses.replace(cfg.sac, **demo.sac_overrides),
         )
 
     return expand("demo", out=Path(demo.out) / "runs", preset_name=demo.preset, steps=demo.steps,
                   seeds=demo.seed_list(), device=demo.device, tasks=[demo.target], eval_every=demo.eval_every,
-                  configure=configure)
+                  eval_episodes=demo.eval_episodes, configure=configure)
 
 
 def run_demo(demo: DemoConfig) -> Path:
@@ -139,7 +141,7 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
             pass
     video_line = "video: skipped (--no-video)"
     if demo.video:
-        video_line = _video(by["cup"][0].path, demo.target, out, console)
+        video_line = _video(by["cup"][0].path, demo.target, out, console, demo.video_size)
     cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
     lines = [
         "", "## Transfer verdict", "",
@@ -162,14 +164,14 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
     return report
 
 
-def _video(run_dir: Path, task: str, out: Path, console) -> str:
+def _video(run_dir: Path, task: str, out: Path, console, size: int) -> str:
     try:
         from cuprl.analysis.video import record_episode
         from cuprl.policies.export import load_policy
         from cuprl.training.evaluate import actor_policy
 
         actor, _ = load_policy(run_dir)
-        v = record_episode(actor_policy(actor), task, 0, out / "cup_final.mp4")
+        v = record_episode(actor_policy(actor), task, 0, out / "cup_final.mp4", size=size)
         return f"video: cup_final.mp4 (success {v['success']:.0f}, return {v['return']:.0f})"
     except CuprlError as e:
         console.print(f"notice: no video, {e}", highlight=False)

@@ -219,6 +219,7 @@ def expand(
     tasks: Sequence[str] | None = None,
     methods: Sequence[str] | None = None,
     eval_every: int | None = None,
+    eval_episodes: int | None = None,
     source_map: Callable[[str], str] | None = None,
     configure: Callable[[TrainConfig], TrainConfig] | None = None,
 ) -> list[RunSpec]:
@@ -228,7 +229,8 @@ def expand(
     changing per machine (bf16 autocast is faster on CPUs with AMX and on recent GPUs).
     `tasks` replaces the experiment's targets and `methods` keeps only the named method columns
     (variant names, e.g. cup,sac), so a machine can run part of a grid. `eval_every` overrides the
-    preset's evaluation interval (short runs want more points on their curves).
+    preset's evaluation interval (short runs want more points on their curves), `eval_episodes` the
+    episodes per evaluation.
     `source_map` (applied to each source spec) and `configure` (applied to each config before its
     run directory is set) exist so tests can run a real grid on the toy env with tiny networks.
 
@@ -251,6 +253,8 @@ def expand(
         raise CuprlError(f"--steps must be positive, got {steps}")
     if eval_every is not None and eval_every <= 0:
         raise CuprlError(f"--eval-every must be positive, got {eval_every}")
+    if eval_episodes is not None and eval_episodes <= 0:
+        raise CuprlError(f"--eval-episodes must be positive, got {eval_episodes}")
     variants = exp.variants()
     if methods is not None:
         known = [v.name for v in variants]
@@ -274,7 +278,7 @@ def expand(
                     progress=False, torch_threads=1, random_steps=min(cfg.random_steps, total // 4),
                     cup=dataclasses.replace(cfg.cup, **{"kl_start": min(cfg.cup.kl_start, total // 2), **var.cup}),
                     sac=dataclasses.replace(cfg.sac, **{"precision": precision or cfg.sac.precision, **var.sac}),
-                    eval_every=eval_every or cfg.eval_every,
+                    eval_every=eval_every or cfg.eval_every, eval_episodes=eval_episodes or cfg.eval_episodes,
                 )
                 if configure is not None:
                     cfg = configure(cfg)
