@@ -12,3 +12,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The `slow` tests first (stable order otherwise): xdist then starts its longest units (the
+    learning tests' sparse-reward group, the demo) at once, and the workers finish together instead
+    of one running a late minute-long group while the other idles."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from cuprl.cli.main import main
 from cuprl.experiments.verdict import compare, success_auc
 
@@ -13,6 +15,7 @@ ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scri
 VIDEO_SIZE = 48  # offscreen rendering is software here: ~0.1 s a frame at the default 256, 126 frames
 
 
+@pytest.mark.slow
 def test_demo_tiny_budget_writes_the_report_and_verdict(tmp_path):
     out = tmp_path / "demo"
     env = {**os.environ, "MUJOCO_GL": "egl"}

@@ -118,6 +118,7 @@ def test_experiment_cli_list_and_dry_run(tmp_path, capsys):
     assert main(["experiment", "nope", "--out", str(tmp_path)]) == 2
 
 
+@pytest.mark.slow
 def test_experiment_cli_trains_a_tiny_grid_end_to_end(tmp_path):
     """The real command, not a dry run: every option reaches the sweep (a wiring slip such as a renamed
     flag would only show here), both runs finish on real Meta-World, and --no-ea skips the EA analysis."""

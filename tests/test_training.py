@@ -105,6 +105,7 @@ def test_corrupt_checkpoint_is_refused_and_left_in_place(tmp_path):
     assert ckpt.exists() and (run / "metrics.csv").exists()
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_loses_nothing_checkpointed(tmp_path):
     """Kill -9 a CLI run after its first checkpoint, then resume it to the end."""
     import signal
