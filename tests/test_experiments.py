@@ -293,6 +293,14 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path):
     expected_auc = np.mean([read_metrics(root / "main" / "hammer-v3" / "cup" / f"s{s}")[i]["eval/success_rate"]
                             for s in range(3) for i in range(5)])
     assert rows[("hammer-v3", "cup")]["auc"] == pytest.approx(expected_auc)
+    # per task, cup against each other method on the AUC: cup's curves rise to 0.9, sac's to 0.4
+    cmp = {(c["task"], c["other"]): c for c in summary["comparisons"]}
+    assert set(cmp) == {(t, "sac") for t in tasks} | {("push-wall-v3", "multipolar")}
+    hammer = cmp[("hammer-v3", "sac")]
+    assert hammer["verdict"] == "ahead"
+    assert hammer["diff"] == pytest.approx(expected_auc - rows[("hammer-v3", "sac")]["auc"])
+    assert hammer["diff_ci"][0] > 0 and hammer["poi"] == 1.0
+    assert "| hammer-v3 | sac | 3 vs 3 |" in md and "| push-wall-v3 | multipolar | 3 vs 1 |" in md
     assert "Notices:" not in md
 
 

@@ -62,6 +62,17 @@ def render_markdown(dirs: Sequence[str | Path], out: Path, runs: Sequence[RunRec
         ci = f"[{fmt(row['lo'])}, {fmt(row['hi'])}]" if row["seeds"] > 1 else "- (1 seed)"
         md.append(f"| {row['task']} | {row['method']} | {row['seeds']} | {row['at_step']} | {fmt(row['success'])} | "
                   f"{ci} | {fmt(row['auc'])} | {fmt(row['return'], 1)} |")
+    if numbers.comparisons:
+        md += ["", f"## {reference} against each method, per task", "",
+               f"Area under the success curve (AUC, as above) per run; {reference}'s mean minus the other's with a "
+               "95% bootstrap interval (seeds resampled per arm), and P("
+               f"{reference} > other) over pairs of runs (ties 1/2). Ahead / behind only when the interval excludes "
+               "0.", "",
+               "| task | vs | seeds | AUC | AUC other | difference | 95% CI | P(better) | verdict |",
+               "|---|---|---|---|---|---|---|---|---|"]
+        md += [f"| {c['task']} | {c['other']} | {len(c['ref_auc'])} vs {len(c['other_auc'])} | {fmt(c['ref_mean'])} | "
+               f"{fmt(c['other_mean'])} | {c['diff']:+.2f} | [{c['diff_ci'][0]:+.2f}, {c['diff_ci'][1]:+.2f}] | "
+               f"{fmt(c['poi'])} | {c['verdict']} |" for c in numbers.comparisons]
     md += ["", "## Success rate during training", "", f"![success rate]({rel(figures.success)})", "",
            "## Return during training", "", f"![return]({rel(figures.returns)})", "",
            "## Aggregate over tasks", "",
@@ -117,7 +128,8 @@ def summary_json(out: Path, runs: Sequence[RunRecord], groups: Groups, labels: S
                  numbers: ReportNumbers, notices: Sequence[str]) -> dict:
     """summary.json's content; its figure list is every PNG below `out` at the time of the call."""
     return {"runs": len(runs), "tasks": list(groups), "methods": list(labels), "reference": reference,
-            "table": numbers.table, "aggregate": numbers.aggregate, "wall_clock": numbers.wall_clock,
+            "table": numbers.table, "comparisons": numbers.comparisons, "aggregate": numbers.aggregate,
+            "wall_clock": numbers.wall_clock,
             "figures": sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png")), "notices": list(notices)}
 
 

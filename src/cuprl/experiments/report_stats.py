@@ -12,12 +12,13 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from cuprl.experiments import stats
 from cuprl.experiments.report_runs import RETURN, SUCCESS, Groups, curve
+from cuprl.experiments.verdict import compare, success_auc
 
 BACKEND = "numpy"  # recorded in summary.json: how the aggregate intervals were computed
 
@@ -44,6 +45,7 @@ class ReportNumbers:
     table: list[dict]  # one row per task and method
     aggregate: dict
     wall_clock: dict[str, dict[str, float]]
+    comparisons: list[dict] = field(default_factory=list)  # reference vs each other method, per task
 
 
 def curve_bands(groups: Groups, key: str, rng: np.random.Generator) -> dict[str, dict[str, Band]]:
@@ -158,4 +160,27 @@ def report_numbers(groups: Groups, reference: str | None, algo_of: dict[str, str
     returns, _ = final_scores(groups, RETURN)
     agg = aggregate(scores, reference, reps=reps, seed=seed)
     table = task_table(groups, scores, returns, at, algo_of, rng)
-    return ReportNumbers(success_bands, return_bands, scores, at, table, agg, wall_clock(groups))
+    return ReportNumbers(success_bands, return_bands, scores, at, table, agg, wall_clock(groups),
+                         task_comparisons(groups, reference, at, seed=seed))
+
+
+def task_comparisons(groups: Groups, reference: str | None, at: dict[str, int], seed: int = 0) -> list[dict]:
+    """Per task, the reference method against each other method on the area under the success curve up to
+    the task's final step (`cuprl.experiments.verdict.compare`: intervals across seeds, P(ref > other), a
+    verdict). Its own generator per comparison, so the report's other numbers do not move."""
+    if reference is None:
+        return []
+    out = []
+    for task, by in groups.items():
+        if reference not in by:
+            continue
+        ref_auc = [success_auc(r.series(SUCCESS), at[task]) for r in by[reference]]
+        for label, recs in by.items():
+            if label == reference:
+                continue
+            other_auc = [success_auc(r.series(SUCCESS), at[task]) for r in recs]
+            try:
+                out.append(compare(task, reference, label, ref_auc, other_auc, at[task], seed=seed).to_dict())
+            except ValueError:  # an arm without any evaluation up to that step
+                continue
+    return out
