@@ -66,7 +66,26 @@ def test_verdict_by_hand():
     assert compare("t", "CUP", "SAC", [0.0, 0.0], [0.0, 0.0], 100).poi == 0.5
 
 
-def test_demo_video_size_out_of_range_is_one_line_error(capsys):
-    assert main(["demo", "--video-size", "481", "--out", "unused"]) == 2
+@pytest.mark.parametrize("size", ["8", "481"])
+def test_demo_video_size_out_of_range_is_one_line_error(capsys, tmp_path, size):
+    assert main(["demo", "--video-size", size, "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == "cuprl: error: --video-size must be an integer in [16, 480], got 481"
+    assert err == f"cuprl: error: --video-size must be an integer in [16, 480], got {size}"
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("sources", ["", " , "])
+def test_demo_without_sources_is_refused_before_training(capsys, tmp_path, sources):
+    # CUP without a source is SAC: a demo run so configured once trained its SAC arm for minutes first
+    assert main(["demo", "--sources", sources, "--out", str(tmp_path / "d")]) == 2
+    assert "--sources needs at least one source spec" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_library_demo_without_sources_is_refused_before_training(tmp_path):
+    from cuprl.errors import CuprlError
+    from cuprl.experiments.demo import DemoConfig, run_demo
+
+    with pytest.raises(CuprlError, match="needs --sources"):
+        run_demo(DemoConfig(sources=(), out=str(tmp_path / "d")))
+    assert not (tmp_path / "d").exists()

@@ -64,9 +64,12 @@ class DemoArgs:
         for name in ("steps", "seeds", "eval_every", "eval_episodes", "workers"):
             check_positive_int(name, getattr(self, name))
         check_seed("seed_start", self.seed_start)
-        check_positive_int("video_size", self.video_size, minimum=16)
-        if self.video_size > 480:  # Meta-World's offscreen buffer is 640x480 and the frames are square
+        video_size_ok = isinstance(self.video_size, int) and 16 <= self.video_size <= 480
+        if not video_size_ok:  # Meta-World's offscreen buffer is 640x480 and the frames are square
             raise CuprlError(f"--video-size must be an integer in [16, 480], got {self.video_size}")
+        if not [s for s in self.sources.split(",") if s.strip()]:
+            raise CuprlError("--sources needs at least one source spec (e.g. zoo:reach-v3,zoo:push-v3; "
+                             "cuprl sources list shows the shipped ones)")
         if self.guided_exploration is not None:
             check_range("guided_exploration", self.guided_exploration, 0.0, 1.0)
         if self.init_temperature is not None:

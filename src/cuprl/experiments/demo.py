@@ -83,14 +83,14 @@ def run_demo(demo: DemoConfig) -> Path:
     from cuprl.experiments.paper_report import build_report
     from cuprl.experiments.sweep import run_sweep
     from cuprl.sources.specs import load_sources
-    from cuprl.validation import validate_train_config
+    from cuprl.training.skeleton import validate_config
 
     validate_task(demo.target)
     spec = EnvSpec.of(demo.target, make_env(demo.target, 0))
     load_sources(list(demo.sources), spec.observation_dim, spec.action_dim)  # fail fast, before any process
     runs = demo_runs(demo)
-    for r in runs:  # every value checked before a process starts or a folder is made
-        validate_train_config(r.config)
+    for r in runs:  # every value checked before a process starts or a folder is made (as `cuprl train` does)
+        validate_config(r.config)
     out = Path(demo.out)
     console = Console(stderr=True, soft_wrap=True)
     cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
