@@ -58,14 +58,15 @@ def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 
     seed = cfg["seed"] if seed is None else seed
     env = make_env(cfg["task"], derive_seed(seed, EVAL_TAG, 0), fixed_goals=cfg.get("fixed_goals", False))
     obs, _ = env.reset()
-    states, outcomes = [], []
+    states, target_dists, outcomes = [], [], []
     success = 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for _ in range(10_000):
             o = np.asarray(obs, dtype=np.float32)
             states.append(o)
-            mean, _ = learner.actor(torch.as_tensor(o[None]))
+            mean, log_std = learner.actor(torch.as_tensor(o[None]))
+            target_dists.append((mean, log_std))  # kept for the scoring: the actor runs once per state
             obs, r, term, trunc, info = env.step(torch.tanh(mean)[0].numpy())
             success = max(success, float(info.get("success", 0.0)))
             outcomes.append((float(r), success))
@@ -74,11 +75,13 @@ def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 
     env.close()
     gen = torch.Generator().manual_seed(derive_seed(seed, EA_TAG))
     all_obs = torch.as_tensor(np.stack(states))
+    all_mean = torch.cat([m for m, _ in target_dists])
+    all_log_std = torch.cat([ls for _, ls in target_dists])
     scores = []
     for i in range(0, len(states), SCORE_CHUNK):
         o = all_obs[i : i + SCORE_CHUNK]
         src = learner.source_outputs(o)
-        mean, log_std = learner.actor(o)
+        mean, log_std = all_mean[i : i + SCORE_CHUNK], all_log_std[i : i + SCORE_CHUNK]
         means = torch.cat([src["source_mean"], mean[:, None]], 1)
         log_stds = torch.cat([src["source_log_std"], log_std[:, None]], 1)
         scores.append(candidate_scores(learner.critic_target, o, means, log_stds, learner.alpha, num_samples,

@@ -87,8 +87,7 @@ def task_table(groups: Groups, scores: dict[str, dict[str, np.ndarray]], returns
         for label, recs in by.items():
             s = scores[label][task]
             lo, hi = stats.percentile_bootstrap_ci(s, rng=rng)
-            auc = float(np.nanmean([np.nanmean([v for k, v in r.series(SUCCESS).items() if k <= at[task]])
-                                    for r in recs]))
+            auc = float(np.nanmean([success_auc(r.series(SUCCESS), at[task]) for r in recs]))
             table.append({"task": task, "method": label, "algo": algo_of[label], "seeds": int(len(s)),
                           "at_step": at[task], "success": float(np.nanmean(s)), "lo": lo, "hi": hi, "auc": auc,
                           "return": float(np.nanmean(returns[label][task]))})
