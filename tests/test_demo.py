@@ -1,5 +1,6 @@
 """`cuprl demo` end to end with a tiny budget: real Meta-World, real training, the report and the verdict."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -8,11 +9,11 @@ import sys
 import pytest
 
 from cuprl.cli.main import main
-from cuprl.experiments.verdict import compare, success_auc
+from cuprl.experiments.verdict import Comparison, compare, success_auc
 
-ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "600",
-        "--eval-every", "300", "--eval-episodes", "1", "--seeds", "2"]
-VIDEO_SIZE = 48  # offscreen rendering is software here: ~0.1 s a frame at the default 256, 126 frames
+ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "400",
+        "--eval-every", "200", "--eval-episodes", "1", "--seeds", "2"]
+VIDEO_SIZE = 48  # offscreen rendering is software here: ~0.03 s a frame at 48 px, 126 frames
 
 
 @pytest.mark.slow
@@ -64,6 +65,9 @@ def test_verdict_by_hand():
     assert compare("t", "CUP", "SAC", [0.0, 0.0, 0.0], [0.2, 0.3, 0.4], 100).verdict == "behind"
     # ties count 1/2: equal arms give P = 0.5
     assert compare("t", "CUP", "SAC", [0.0, 0.0], [0.0, 0.0], 100).poi == 0.5
+    # the demo reads the report's comparison back from summary.json and relabels it
+    back = Comparison.from_dict(json.loads(json.dumps(ahead.to_dict())), ref="cup")
+    assert back == dataclasses.replace(ahead, ref="cup") and back.sentence().startswith("cup is ahead of SAC")
 
 
 @pytest.mark.parametrize("size", ["8", "481"])

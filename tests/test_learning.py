@@ -47,7 +47,8 @@ def root(tmp_path_factory):
 
 
 def test_sac_solves_dense_point_goal(tmp_path):
-    train(_cfg("cuprl/PointGoal-v0", "sac", 0, 4000, tmp_path / "sac"))
+    # success 0.9 at 2000 steps and 1.0 at 3000 on this machine: 3000 leaves room for CPU drift
+    train(_cfg("cuprl/PointGoal-v0", "sac", 0, 3000, tmp_path / "sac"))
     assert read_metrics(tmp_path / "sac")[-1]["eval/success_rate"] >= 0.8
 
 

@@ -1,4 +1,4 @@
-"""Offscreen videos of a policy (MuJoCo with MUJOCO_GL=egl; software rendering is ~10 frames/s)."""
+"""Offscreen videos of a policy (MuJoCo with MUJOCO_GL=egl; software rendering, without shadows, ~25 frames/s)."""
 
 from __future__ import annotations
 
@@ -24,8 +24,13 @@ def record_episode(
     every: int = 4,
     size: int = 256,
     fps: int = 20,
+    shadows: bool = False,
 ) -> dict:
-    """Render one evaluation episode (every `every`-th frame) to MP4 or GIF; returns its stats."""
+    """Render one evaluation episode (every `every`-th frame) to MP4 or GIF; returns its stats.
+
+    Shadows are off unless `shadows`: with software rendering (no GPU) they cost three quarters of
+    each frame (Meta-World at 256 px: 0.18 CPU-s a frame with them, 0.04 without).
+    """
     os.environ.setdefault("MUJOCO_GL", "egl")
     import imageio.v2 as imageio
 
@@ -34,6 +39,8 @@ def record_episode(
         raise CuprlError(f"--video must end in .mp4 or .gif, got {path.name}")
     try:
         env = make_env(task, derive_seed(seed, EVAL_TAG, 0), render_mode="rgb_array", render_size=size)
+        if not shadows:
+            _no_shadows(env)
         obs, _ = env.reset()
         frames = [env.render()]
     except Exception as e:  # no GL context: EGL/OSMesa missing
@@ -58,6 +65,13 @@ def record_episode(
     else:
         imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
     return {"path": str(path), "return": ret, "success": success, "frames": len(frames)}
+
+
+def _no_shadows(env) -> None:
+    """Stop a MuJoCo env's lights from casting shadows (a visual-only model field; dynamics unchanged)."""
+    model = getattr(env.unwrapped, "model", None)
+    if model is not None and hasattr(model, "light_castshadow"):
+        model.light_castshadow[:] = 0
 
 
 def _upside_down(task: str) -> bool:

@@ -58,7 +58,7 @@ class DemoArgs:
     video: bool = True
     """record a video of the final CUP policy (--no-video skips it)"""
     video_size: Annotated[int, hint(metavar="PX")] = _D.video_size
-    """video frame width and height in pixels, 16-480 (software rendering costs ~0.1 s a frame at 256)"""
+    """video frame width and height in pixels, 16-480 (software rendering costs ~0.04 CPU-s a frame at 256)"""
 
     def validate(self) -> None:
         for name in ("steps", "seeds", "eval_every", "eval_episodes", "workers"):

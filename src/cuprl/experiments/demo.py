@@ -121,17 +121,15 @@ def cup_settings(cfg: TrainConfig) -> str:
 def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wall_s: float, trained: bool,
                        console: Console, report: Path) -> Path:
     """The verdict (CUP vs SAC on the area under the success curve), appended to report.md, printed, and
-    saved in demo.json; and a video of one final CUP policy."""
-    from cuprl.experiments.report_runs import SUCCESS, find_runs, group_runs
-    from cuprl.experiments.verdict import compare, success_auc
+    saved in demo.json; and a video of one final CUP policy. The verdict is the report's own comparison
+    (summary.json's "comparisons", `cuprl.experiments.verdict.compare`), relabelled for the sentence."""
+    from cuprl.experiments.verdict import Comparison
 
-    records, _ = find_runs([out / "runs"])
-    by = group_runs(records).get(demo.target, {})
-    if "cup" not in by or "sac" not in by:
+    found = [c for c in json.loads((report.parent / "summary.json").read_text()).get("comparisons", [])
+             if (c["task"], c["ref"], c["other"]) == (demo.target, "cup", "sac")]
+    if not found:
         raise CuprlError(f"{out}: the demo needs finished cup and sac runs on {demo.target}")
-    up_to = min(r.last_step for recs in by.values() for r in recs)
-    aucs = {m: [success_auc(r.series(SUCCESS), up_to) for r in by[m]] for m in ("cup", "sac")}
-    cmp = compare(demo.target, "CUP", "SAC", aucs["cup"], aucs["sac"], up_to)
+    cmp = Comparison.from_dict(found[0], ref="CUP", other="SAC")
     # Wall time: this call's, when it trained; a call that only rebuilt the report keeps the earlier figure.
     previous = out / "demo.json"
     if not trained and previous.exists():
@@ -140,9 +138,10 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
         except (json.JSONDecodeError, ValueError):
             pass
     video_line = "video: skipped (--no-video)"
+    cup_run = min((r for r in runs if r.config.algo == "cup"), key=lambda r: r.seed)
     if demo.video:
-        video_line = _video(by["cup"][0].path, demo.target, out, console, demo.video_size)
-    cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
+        video_line = _video(cup_run.run_dir, demo.target, out, console, demo.video_size)
+    cup_cfg = cup_run.config
     lines = [
         "", "## Transfer verdict", "",
         f"**{cmp.sentence()}**", "",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -67,6 +67,13 @@ class Comparison:
 
     def to_dict(self) -> dict:
         return {**asdict(self), "verdict": self.verdict, "sentence": self.sentence()}
+
+    @classmethod
+    def from_dict(cls, d: dict, **changes) -> Comparison:
+        """The inverse of `to_dict` (as read back from summary.json), with `changes` applied (e.g. labels)."""
+        kw = {f.name: d[f.name] for f in fields(cls)}
+        kw.update({k: tuple(kw[k]) for k in ("ref_ci", "other_ci", "diff_ci", "poi_ci")}, **changes)
+        return cls(**kw)
 
 
 def compare(task: str, ref: str, other: str, ref_auc: Sequence[float], other_auc: Sequence[float], up_to: int,
