@@ -195,6 +195,15 @@ def test_warns_when_steps_do_not_pass_random_steps(tmp_path, capsys):
     assert rc == 0 and "warning: --steps 200 is not beyond --random-steps 200" in err
 
 
+def test_refused_config_prints_no_warnings_first(tmp_path, capsys):
+    # --steps -5 also lies within --random-steps and under --eval-every: the error alone is printed
+    refused(["train", "--task", TOY, "--steps", "-5", "--run-dir", str(tmp_path / "r")], capsys,
+            "--steps must be a positive integer, got -5")
+    refused(["train", "--task", "nosuch-v3", "--steps", "100", "--run-dir", str(tmp_path / "r")], capsys,
+            "unknown task 'nosuch-v3'")
+    assert not (tmp_path / "r").exists()
+
+
 def _cli(*args, cwd):
     return subprocess.run([sys.executable, "-m", "cuprl.cli.main", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=120)

@@ -82,8 +82,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cfg = parse(argv)  # before the training loop's import: `--help` and parse errors pay for no torch
     from cuprl.training.loop import train
+    from cuprl.training.skeleton import validate_config
     from cuprl.validation import config_warnings
 
+    validate_config(cfg, sources_given=False)  # a refused config prints its one error line, no warnings first
     for w in config_warnings(cfg):
         print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
     summary = train(cfg)
