@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from cuprl.config import SACConfig, TrainConfig
+from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.errors import CuprlError
 from cuprl.training.loop import train
 from cuprl.training.rundir import latest_checkpoint, read_metrics
@@ -158,3 +158,68 @@ def test_non_finite_loss_stops_with_one_line_and_keeps_checkpoint(tmp_path):
     assert "\n" not in str(e.value)
     assert latest_checkpoint(run).name == "step_0000000500.pt"
     assert [r["step"] for r in read_metrics(run)] == [500.0]
+
+
+class _FaultySource:
+    """A user-written source (a SourcePolicy by duck typing) with one fault: a wrong output shape,
+    non-finite outputs where the position's x passes 0.5, or an exception."""
+
+    def __init__(self, fault: str, obs_dim: int = 4, act_dim: int = 2):
+        self.name, self.observation_dim, self.action_dim, self.fault = f"my-{fault}", obs_dim, act_dim, fault
+
+    def check_compatible(self, observation_dim, action_dim):
+        pass
+
+    def distribution(self, obs):
+        import torch
+
+        b = obs.shape[0]
+        if self.fault == "shape":
+            return torch.zeros(b, self.action_dim + 1), torch.zeros(b, self.action_dim + 1)
+        if self.fault == "raise":
+            raise RuntimeError("controller offline")
+        mean = torch.zeros(b, self.action_dim)
+        if self.fault == "nan":
+            mean[obs[:, 0] > 0.5] = float("nan")
+        return mean, torch.zeros(b, self.action_dim)
+
+
+@pytest.mark.parametrize("fault, message", [
+    ("shape", r"source 'my-shape': distribution\(obs\) returned a mean of shape \(2, 3\) for 2 observations, "
+              r"expected \(2, 2\)"),
+    ("raise", r"source 'my-raise': distribution\(obs\) raised RuntimeError: controller offline"),
+])
+def test_a_source_with_wrong_outputs_is_refused_before_training(tmp_path, fault, message):
+    with pytest.raises(CuprlError, match=message) as e:
+        train(tiny(tmp_path / "run", algo="cup"), sources=[_FaultySource(fault)])
+    assert "\n" not in str(e.value)
+    assert not (tmp_path / "run").exists()  # refused before the run directory's first write
+
+
+def test_non_finite_source_outputs_are_named_as_the_cause(tmp_path):
+    # the losses go non-finite because of the source, so the error names it instead of the learning rate
+    with pytest.raises(CuprlError, match=r"non-finite .*\(source 'my-nan' returned non-finite \(mean, log_std\) "
+                                         r"on \d+ of \d+ states") as e:
+        train(tiny(tmp_path / "run", algo="cup", steps=1500, cup=CUPConfig(kl_start=400)),
+              sources=[_FaultySource("nan")])
+    assert "learning rate" not in str(e.value)
+
+
+def test_checking_a_source_leaves_every_rng_as_it_was():
+    import numpy as np
+    import torch
+
+    from cuprl.sources.base import check_source_outputs
+
+    class Noisy(_FaultySource):
+        def distribution(self, obs):  # a source that draws random numbers when called
+            np.random.rand()
+            return torch.randn(obs.shape[0], 2), torch.zeros(obs.shape[0], 2)
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    check_source_outputs(Noisy("ok"), 4)
+    after = (torch.rand(1).item(), np.random.rand())
+    torch.manual_seed(0)
+    np.random.seed(0)
+    assert after == (torch.rand(1).item(), np.random.rand())

@@ -39,6 +39,42 @@ class SourcePolicy(ABC):
             )
 
 
+def source_output_problem(source: SourcePolicy, obs: torch.Tensor, check_finite: bool = True) -> str | None:
+    """What is wrong with `source.distribution(obs)`, in words, or None: it must return two tensors of
+    shape (B, action_dim), and (with `check_finite`) finite ones. Never raises for the source's sake."""
+    try:
+        out = source.distribution(obs)
+    except Exception as e:  # a user's source may raise anything; the caller words the error
+        return f"raised {type(e).__name__}: {e}"
+    if not (isinstance(out, (tuple, list)) and len(out) == 2 and all(isinstance(t, torch.Tensor) for t in out)):
+        return f"returned {type(out).__name__}, not a pair of tensors (mean, log_std)"
+    want = (obs.shape[0], source.action_dim)
+    for label, t in zip(("mean", "log_std"), out, strict=True):
+        if tuple(t.shape) != want:
+            return f"returned a {label} of shape {tuple(t.shape)} for {want[0]} observations, expected {want}"
+    if check_finite:
+        bad = ~(torch.isfinite(out[0]) & torch.isfinite(out[1])).all(dim=1)
+        if bool(bad.any()):
+            return f"returned non-finite (mean, log_std) on {int(bad.sum())} of {want[0]} states"
+    return None
+
+
+def check_source_outputs(source: SourcePolicy, observation_dim: int, device: str | torch.device = "cpu") -> None:
+    """One-line CuprlError if `source` does not map a batch of observations to two (B, action_dim)
+    tensors. Probed on zero observations (shapes only: a controller may be undefined at the origin),
+    with every RNG left as it was, so checking a source does not change the run."""
+    import numpy as np
+
+    np_state = np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        problem = source_output_problem(source, torch.zeros(2, observation_dim, device=device), check_finite=False)
+    np.random.set_state(np_state)
+    if problem:
+        raise CuprlError(f"source {source.name!r}: distribution(obs) {problem} "
+                         f"(a source maps (B, observation_dim) observations to pre-tanh (mean, log_std), "
+                         f"each (B, action_dim))")
+
+
 class MeanLimitedSource(SourcePolicy):
     """A source whose pre-tanh means are clamped to +-`mean_limit` (not in the paper; docs/design.md).
 

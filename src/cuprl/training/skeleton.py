@@ -28,7 +28,7 @@ from cuprl.envs.pool import EnvPool, derive_seed
 from cuprl.errors import CuprlError
 from cuprl.policies.export import save_policy
 from cuprl.registry import method
-from cuprl.sources.base import SourcePolicy
+from cuprl.sources.base import SourcePolicy, check_source_outputs, source_output_problem
 from cuprl.training.evaluate import Evaluator
 from cuprl.training.rundir import (
     MetricsCSV,
@@ -147,6 +147,7 @@ class RunSkeleton:
             sources = load_sources(cfg.source_specs(), spec.observation_dim, spec.action_dim, cfg.device)
         for s in sources or []:
             s.check_compatible(spec.observation_dim, spec.action_dim)
+            check_source_outputs(s, spec.observation_dim, self.device)
         self.sources = list(sources or [])
         self.learner = self.make_learner(spec)
         self.setup(spec)
@@ -269,7 +270,27 @@ class RunSkeleton:
         ckpt = latest_checkpoint(self.run_dir)
         kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
         shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
-        raise CuprlError(f"non-finite {shown} near step {self.step}; training stopped, {kept} {self.non_finite_hint}")
+        hint = self.non_finite_hint
+        culprit = self.non_finite_source()
+        if culprit:  # then the learning rate is not the cause: say which source's outputs were
+            hint = f"(source {culprit}; a source must return finite (mean, log_std))"
+        raise CuprlError(f"non-finite {shown} near step {self.step}; training stopped, {kept} {hint}")
+
+    def non_finite_source(self) -> str | None:
+        """The first source whose outputs are non-finite on the current and the recently stored
+        observations, with what it returned, or None."""
+        if not self.sources or self.obs is None:
+            return None
+        obs = [torch.as_tensor(np.asarray(self.obs), dtype=torch.float32, device=self.device)]
+        buffer = getattr(self, "buffer", None)
+        if buffer is not None and len(buffer):
+            obs.append(buffer.data["obs"][: min(len(buffer), 1000)].to(self.device))
+        batch = torch.cat(obs)
+        for s in self.sources:
+            problem = source_output_problem(s, batch)
+            if problem:
+                return f"{s.name!r} {problem}"
+        return None
 
     # ----- evaluation, export -------------------------------------------------------------------------
     def evaluate_and_log(self, interval_steps: int, interval_time: float) -> dict[str, float]:
