@@ -59,7 +59,13 @@ def test_space_mismatch_names_source_and_dims(tmp_path):
         load_source("scripted:push-v3", 39, 2)
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip", "missing_weights", "missing_card", "not_cuprl", "bad_json"])
+EXPECTED_WORDS = {"truncate": "sha256", "flip": "sha256", "missing_weights": "weights .* are missing",
+                  "missing_card": "card .* is missing", "not_cuprl": "cuprl", "bad_json": "not valid JSON",
+                  "missing_both": "no policy at .*: neither"}
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "missing_weights", "missing_card", "not_cuprl", "bad_json",
+                                    "missing_both"])
 def test_bad_policy_files_are_refused_in_one_line(tmp_path, damage):
     path, _ = _export(tmp_path)
     weights, card = path / "policy.safetensors", path / "policy.json"
@@ -77,7 +83,10 @@ def test_bad_policy_files_are_refused_in_one_line(tmp_path, damage):
         card.write_text(json.dumps({"format": "something-else"}))
     elif damage == "bad_json":
         card.write_text("{not json")
-    with pytest.raises(CuprlError) as e:
+    elif damage == "missing_both":
+        weights.unlink()
+        card.unlink()
+    with pytest.raises(CuprlError, match=EXPECTED_WORDS[damage]) as e:
         load_source(str(path), 39, 4)
     assert "\n" not in str(e.value) and str(e.value).startswith("source ")
 

@@ -109,6 +109,9 @@ def read_verified_tensors(weights_path: Path, card: dict[str, Any]) -> dict[str,
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[TanhGaussianActor, dict[str, Any]]:
     """Load an exported policy safely: checks the card, the file's hash, tensor shapes and finiteness."""
     weights_path, card_path = policy_paths(path)
+    if not weights_path.exists() and not card_path.exists():
+        raise CuprlError(f"no policy at {path}: neither {weights_path} nor {card_path} exists "
+                         f"(a cuprl policy is policy.safetensors + policy.json)")
     card = read_card(card_path)
     if card["kind"] != "tanh_gaussian_mlp":  # e.g. a MULTIPOLAR policy, which acts through its sources
         raise CuprlError(
