@@ -2,6 +2,8 @@
 target a source solves with no learning at all, the reference for what reusing it can give. Usage:
 
     python benchmarks/sources_on_targets.py --out benchmarks/results/sources_on_targets/sources_on_targets.csv
+    python benchmarks/sources_on_targets.py --targets peg-insert-side-v3,push-back-v3,shelf-place-v3 \
+        --out benchmarks/results/sources_on_targets/sources_on_evaluation_targets.csv
 """
 
 from __future__ import annotations
@@ -35,10 +37,11 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results/sources_on_targets/sources_on_targets.csv")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--targets", default=",".join(TARGETS), help="comma-separated target tasks")
     args = p.parse_args()
     torch.set_num_threads(1)
     rows = []
-    for target in TARGETS:
+    for target in args.targets.split(","):
         env_spec = EnvPool(target, [args.seed]).spec
         sources = load_sources(list(SOURCES), env_spec.observation_dim, env_spec.action_dim)
         for spec, src in zip(SOURCES, sources, strict=True):
