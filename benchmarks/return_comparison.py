@@ -46,9 +46,11 @@ def main() -> None:
         if not ref or not other:
             continue
         steps = min(len(r) for r in ref + other)
-        for measure, pick in (("mean over evaluations", lambda r: float(np.mean(r[:steps]))),
-                              ("final", lambda r: r[steps - 1])):
-            c = compare(task, a.ref, a.other, [pick(r) for r in ref], [pick(r) for r in other], up_to=steps)
+        measures = {"mean over evaluations": ([float(np.mean(r[:steps])) for r in ref],
+                                              [float(np.mean(r[:steps])) for r in other]),
+                    "final": ([r[steps - 1] for r in ref], [r[steps - 1] for r in other])}
+        for measure, (x, y) in measures.items():
+            c = compare(task, a.ref, a.other, x, y, up_to=steps)
             verdict = {"ahead": f"{a.ref} ahead", "behind": f"{a.ref} behind",
                        "indistinguishable": "cannot be told apart"}[c.verdict]
             print(f"| {task} | {len(ref)} vs {len(other)} | {measure} | {c.ref_mean:.1f} | {c.other_mean:.1f} | "
