@@ -58,3 +58,13 @@ def test_add_rejects_missing_fields():
         assert "source_mean" in str(e)
     else:
         raise AssertionError("missing field accepted")
+
+
+def test_newest_rows_follow_the_ring():
+    buf = ReplayBuffer(5, 1, 1)
+    for start in (0, 3, 6):  # 9 transitions into 5 slots: the ring wraps
+        n = 3
+        vals = torch.arange(start, start + n, dtype=torch.float32)[:, None]
+        buf.add(obs=vals, action=vals, reward=vals[:, 0], next_obs=vals, terminated=vals[:, 0] * 0)
+    assert buf.newest("obs", 3)[:, 0].tolist() == [6.0, 7.0, 8.0]
+    assert buf.newest("obs", 99)[:, 0].tolist() == [4.0, 5.0, 6.0, 7.0, 8.0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+import numpy as np
 import torch
 
 from cuprl.errors import CuprlError
@@ -63,8 +64,6 @@ def check_source_outputs(source: SourcePolicy, observation_dim: int, device: str
     """One-line CuprlError if `source` does not map a batch of observations to two (B, action_dim)
     tensors. Probed on zero observations (shapes only: a controller may be undefined at the origin),
     with every RNG left as it was, so checking a source does not change the run."""
-    import numpy as np
-
     np_state = np.random.get_state()
     with torch.random.fork_rng(devices=[]):
         problem = source_output_problem(source, torch.zeros(2, observation_dim, device=device), check_finite=False)

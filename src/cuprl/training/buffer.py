@@ -58,6 +58,12 @@ class ReplayBuffer:
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=self.generator)
         return {k: v[idx] for k, v in self.data.items()}
 
+    def newest(self, field: str, n: int) -> torch.Tensor:
+        """The `n` most recently added rows of `field`, oldest first (all of them while fewer are stored)."""
+        n = min(int(n), self.size)
+        idx = (torch.arange(-n, 0, device=self.device) + self.pos) % self.capacity
+        return self.data[field][idx]
+
     def state_dict(self) -> dict:
         """The filled rows as stored (ring order kept, so sampling continues identically after load)."""
         rows = {k: v[: self.size].clone() for k, v in self.data.items()}

@@ -59,6 +59,9 @@ class Trainer(RunSkeleton):
         self.accum_counts: dict[str, int] = {}
         self.accum_count = 0
 
+    def recent_observations(self) -> torch.Tensor:
+        return torch.cat([super().recent_observations(), self.buffer.newest("obs", 1000).to(self.device)])
+
     # ----- checkpoint -------------------------------------------------------------------------------
     def extra_state(self) -> tuple[dict[str, Any], dict[str, Any]]:
         return {"buffer": self.buffer.state_dict(), "accum": dict(self.accum)}, {

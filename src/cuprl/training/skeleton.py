@@ -276,16 +276,17 @@ class RunSkeleton:
             hint = f"(source {culprit}; a source must return finite (mean, log_std))"
         raise CuprlError(f"non-finite {shown} near step {self.step}; training stopped, {kept} {hint}")
 
+    def recent_observations(self) -> torch.Tensor:
+        """Observations to re-run the sources on when the losses go non-finite: the envs' current ones
+        (a trainer with a replay buffer adds its newest)."""
+        return torch.as_tensor(np.asarray(self.obs), dtype=torch.float32, device=self.device)
+
     def non_finite_source(self) -> str | None:
-        """The first source whose outputs are non-finite on the current and the recently stored
-        observations, with what it returned, or None."""
+        """The first source whose outputs are non-finite on `recent_observations()`, with what it
+        returned, or None."""
         if not self.sources or self.obs is None:
             return None
-        obs = [torch.as_tensor(np.asarray(self.obs), dtype=torch.float32, device=self.device)]
-        buffer = getattr(self, "buffer", None)
-        if buffer is not None and len(buffer):
-            obs.append(buffer.data["obs"][: min(len(buffer), 1000)].to(self.device))
-        batch = torch.cat(obs)
+        batch = self.recent_observations()
         for s in self.sources:
             problem = source_output_problem(s, batch)
             if problem:
