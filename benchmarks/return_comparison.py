@@ -2,7 +2,7 @@
 
     python benchmarks/return_comparison.py ROOT [ROOT ...] [--ref cup --other sac]
 
-For every task under the roots (run folders TASK/METHOD/sN/metrics.csv, as a sweep writes them): each
+For every task under the roots (run directories found and labelled as `cuprl report` does): each
 run's mean evaluation return over all its evaluations (the area under the return curve, per
 evaluation) and its final return; the difference of the two arms' means with a 95% bootstrap interval
 (seeds resampled per arm) and P(ref > other), by `cuprl.experiments.verdict.compare`, the same
@@ -12,24 +12,19 @@ statistics the report uses for the success AUC. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from cuprl.experiments.report_runs import find_runs, group_runs
 from cuprl.experiments.verdict import compare
-from cuprl.training.rundir import read_metrics
 
 
-def runs_by_task(roots: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
-    """task -> method -> one list of evaluation returns per run."""
-    out: dict[str, dict[str, list[list[float]]]] = defaultdict(lambda: defaultdict(list))
-    for root in roots:
-        for metrics in sorted(root.rglob("metrics.csv")):
-            seed_dir = metrics.parent
-            method, task = seed_dir.parent.name, seed_dir.parent.parent.name
-            out[task][method].append([float(r["eval/return"]) for r in read_metrics(seed_dir)])
-    return out
+def returns_by_task(roots: list[Path]) -> dict[str, dict[str, list[list[float]]]]:
+    """task -> method label -> one list of evaluation returns per run (the report's run discovery)."""
+    runs, _ = find_runs(roots)
+    return {task: {label: [[r["eval/return"] for r in rec.rows] for rec in recs] for label, recs in by.items()}
+            for task, by in group_runs(runs).items()}
 
 
 def main() -> None:
@@ -41,7 +36,7 @@ def main() -> None:
     print("| task | seeds | measure | mean return " + a.ref + " | " + a.other + " | difference [95% CI] | "
           f"P({a.ref} > {a.other}) | verdict |")
     print("|---|---|---|---|---|---|---|---|")
-    for task, methods in sorted(runs_by_task(a.roots).items()):
+    for task, methods in sorted(returns_by_task(a.roots).items()):
         ref, other = methods.get(a.ref, []), methods.get(a.other, [])
         if not ref or not other:
             continue
