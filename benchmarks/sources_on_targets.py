@@ -12,24 +12,14 @@ import argparse
 import csv
 import sys
 
-import numpy as np
 import torch
 
+from cuprl.analysis.rank_sources import act_alone
 from cuprl.envs.pool import EnvPool
 from cuprl.sources.specs import load_sources
-from cuprl.training.evaluate import evaluate
 
 SOURCES = ("zoo:reach-v3", "zoo:push-v3", "zoo:pick-place-v3")
 TARGETS = ("push-wall-v3", "pick-place-wall-v3", "hammer-v3")
-
-
-def source_policy(source):
-    @torch.no_grad()
-    def act(obs: np.ndarray) -> np.ndarray:
-        mean, _ = source.distribution(torch.as_tensor(obs, dtype=torch.float32))
-        return torch.tanh(mean).numpy()
-
-    return act
 
 
 def main() -> None:
@@ -45,7 +35,7 @@ def main() -> None:
         env_spec = EnvPool(target, [args.seed]).spec
         sources = load_sources(list(SOURCES), env_spec.observation_dim, env_spec.action_dim)
         for spec, src in zip(SOURCES, sources, strict=True):
-            res = evaluate(source_policy(src), target, args.seed, args.episodes)
+            res = act_alone(src, target, args.seed, args.episodes)  # the one implementation (cuprl rank-sources')
             rows.append({"target": target, "source": spec, "episodes": args.episodes,
                          "success_rate": res.success_rate, "mean_return": res.mean_return})
             print(rows[-1], flush=True)

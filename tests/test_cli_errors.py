@@ -83,6 +83,8 @@ BAD_NEW_RUN = [
     (["--steps", "many"], "Error parsing --steps"),
     (["--stepz", "3"], "did you mean --steps?"),
     (["--algo", "cup"], "--algo cup needs --sources"),
+    (["--num-envs", "100000"], "--num-envs must be at most 256, got 100000"),
+    (["--buffer-size", "1000000000000"], "--buffer-size 1000000000000: the replay buffer needs about"),
 ]
 
 

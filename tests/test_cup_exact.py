@@ -102,7 +102,7 @@ def _config(**kw) -> CUPConfig:
     cfg = CUPConfig(kl_start=0, **kw)  # the paper's beta1, beta2, k and head reduction: the defaults
     if hasattr(cfg, "score_log_prob"):
         cfg = dataclasses.replace(cfg, score_log_prob="tanh")  # the paper's exact log pi in Eq. (7)
-    # the exact values are fp32 arithmetic; the bf16 scoring pass (the default) is checked apart below
+    # the exact values are fp32 arithmetic; the bf16 scoring pass (auto picks it where it is fast) is checked below
     return dataclasses.replace(cfg, score_precision="fp32")
 
 
@@ -182,8 +182,8 @@ def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch):
 
 
 def test_bf16_scoring_pass_picks_the_hand_computed_guidance(monkeypatch):
-    """The default scoring precision (bf16) on the same case: the same guidance per state, and EA within
-    bf16's rounding of the scores (8 significant bits: 2^-8 of their magnitude, twice for a difference)."""
+    """bf16 scoring (auto's choice where bf16 is fast) on the same case: the same guidance per state, and EA
+    within bf16's rounding of the scores (8 significant bits: 2^-8 of their magnitude, twice for a difference)."""
     learner = _learner(dataclasses.replace(_config(), score_precision="bf16"))
     reg, info, eps = _run(learner, monkeypatch)
     hand = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2)

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 from doubles import ConstSource
 from torch import nn
@@ -111,14 +112,53 @@ def test_score_is_monte_carlo_of_q_minus_alpha_log_pi():
             torch.testing.assert_close(scores[b, c], torch.stack(vals).mean())
 
 
-def test_ea_nonnegative_and_target_wins_ties():
+def test_gaussian_score_by_hand():
+    """log_prob="gaussian" (the authors' code): every sample scored with the pre-tanh Gaussian density, except
+    the target's (last column's) first sample, scored with the exact tanh-Gaussian log pi. Python floats."""
+    means = torch.tensor([[[1.5, -0.5], [0.2, 1.0]], [[-1.2, 0.8], [0.4, -1.5]]])  # (B=2, C=2, A=2)
+    log_stds = torch.tensor([[[-0.5, -1.0], [0.0, -0.3]], [[-0.8, -0.2], [-0.4, 0.1]]])
+    obs, alpha, k = torch.tensor([[0.3, -0.2], [1.0, 0.5]]), 0.7, 2
+
+    def q_fn(o, a):  # two heads, different in every cell: (heads, k, B, C)
+        return torch.stack([a.sum(-1) + o.sum(-1), 2.0 * a[..., 0] - a[..., 1]])
+
+    gen = torch.Generator().manual_seed(3)
+    scores = candidate_scores(q_fn, obs, means, log_stds, torch.tensor(alpha), k, log_prob="gaussian", generator=gen)
+    tanh_scores = candidate_scores(q_fn, obs, means, log_stds, torch.tensor(alpha), k, log_prob="tanh",
+                                   generator=torch.Generator().manual_seed(3))
+    eps = torch.randn(k, 2, 2, 2, generator=torch.Generator().manual_seed(3)).tolist()
+    o, m, ls = obs.tolist(), means.tolist(), log_stds.tolist()
+    for b in range(2):
+        for c in range(2):
+            vals = []
+            for j in range(k):
+                u = [m[b][c][d] + math.exp(ls[b][c][d]) * eps[j][b][c][d] for d in range(2)]
+                lp = sum(-0.5 * eps[j][b][c][d] ** 2 - ls[b][c][d] - 0.5 * math.log(2 * math.pi) for d in range(2))
+                if c == 1 and j == 0:  # the target's first sample: exact
+                    lp -= sum(math.log(1.0 - math.tanh(x) ** 2) for x in u)
+                a = [math.tanh(x) for x in u]
+                q = max(a[0] + a[1] + o[b][0] + o[b][1], 2.0 * a[0] - a[1])
+                vals.append(q - alpha * lp)
+            assert float(scores[b, c]) == pytest.approx(sum(vals) / k, abs=1e-5)
+            assert abs(float(scores[b, c] - tanh_scores[b, c])) > 0.05  # the two branches differ in every cell
+
+
+def test_ea_is_best_minus_target_and_target_wins_ties():
+    """Against a per-row hand computation: guidance = the first strictly best source, else the target
+    (last column); EA = its score minus the target's, 0 where the target is chosen."""
     scores = torch.randn(1000, 4)
+    scores[:50, 1] = scores[:50, 3] = scores[:50].max(dim=1).values  # a source ties the best target
     index, ea = select_guidance(scores)
-    assert (ea >= 0).all()
-    target_rows = index == 3
-    assert torch.equal(ea[target_rows], torch.zeros(int(target_rows.sum())))
-    tie = torch.tensor([[1.0, 1.0]])
-    assert select_guidance(tie)[0].item() == 1
+    want_index, want_ea = [], []
+    for row in scores.tolist():
+        best = max(row)
+        want_index.append(row.index(best) if best > row[3] else 3)
+        want_ea.append(best - row[3])
+    assert index.tolist() == want_index
+    torch.testing.assert_close(ea, torch.tensor(want_ea), rtol=0, atol=1e-6)
+    assert index[:50].eq(3).all() and ea[:50].eq(0).all()  # ties go to the target
+    assert 200 < int(index.ne(3).sum()) < 1000  # both outcomes occur: the checks above have something to see
+    assert select_guidance(torch.tensor([[1.0, 1.0]]))[0].item() == 1
 
 
 def test_weight_clipped_at_beta2_abs_v_and_zero_for_target():

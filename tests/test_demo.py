@@ -6,10 +6,12 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from cuprl.cli.main import main
 from cuprl.experiments.verdict import Comparison, compare, success_auc
+from cuprl.training.rundir import read_metrics
 
 ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "400",
         "--eval-every", "200", "--eval-episodes", "1", "--seeds", "2"]
@@ -36,8 +38,16 @@ def test_demo_tiny_budget_writes_the_report_and_verdict(tmp_path):
         for seed in (0, 1):
             assert (out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}" / "policy.safetensors").exists()
     saved = json.loads((out / "demo.json").read_text())
-    assert saved["comparison"]["verdict"] in ("ahead", "behind", "indistinguishable")
-    assert len(saved["comparison"]["ref_auc"]) == 2 and "CUP" in r.stderr
+    # the verdict against one recomputed from the runs' own metrics.csv: AUC = mean eval success up to 400 steps
+    cmp = saved["comparison"]
+    assert cmp["up_to"] == 400 and (cmp["ref"], cmp["other"]) == ("CUP", "SAC")
+    auc = {algo: [float(np.mean([row["eval/success_rate"] for row in read_metrics(
+        out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}") if row["step"] <= 400])) for seed in (0, 1)]
+        for algo in ("cup", "sac")}
+    assert cmp["ref_auc"] == pytest.approx(auc["cup"], abs=1e-12)
+    assert cmp["other_auc"] == pytest.approx(auc["sac"], abs=1e-12)
+    assert cmp["verdict"] == compare("push-wall-v3", "CUP", "SAC", auc["cup"], auc["sac"], 400).verdict
+    assert cmp["sentence"] in report and "CUP" in r.stderr
     # a second call (in this process: the first one tested the command itself) finds every run finished,
     # rebuilds the report and keeps the first call's wall time
     assert main([*ARGS, "--out", str(out), "--no-video"]) == 0

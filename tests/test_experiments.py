@@ -3,6 +3,7 @@
 import contextlib
 import csv
 import dataclasses
+import importlib.util
 import io
 import json
 import os
@@ -209,19 +210,32 @@ def test_a_run_being_trained_elsewhere_is_refused(tmp_path):
     assert not (spec.run_dir / "config.json").exists()
 
 
-@pytest.mark.skipif(os.environ.get("CUPRL_TEST_RAY") != "1",
-                    reason="starts a local Ray instance (slow on 2 loaded cores); set CUPRL_TEST_RAY=1")
-def test_sweep_on_a_local_ray_instance(tmp_path):
-    ray = pytest.importorskip("ray")
-    runs = toy_grid("push-on-push", tmp_path)
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                    reason='Ray is not installed (pip install -e ".[experiments]"; .ci/run installs it)')
+@pytest.mark.skipif(os.environ.get("CUPRL_TEST_RAY") == "0", reason="CUPRL_TEST_RAY=0 turns the Ray test off")
+def test_sweep_on_a_local_ray_instance(tmp_path, monkeypatch):
+    import ray
+
+    inits: list[dict] = []
+    real_init = ray.init
+
+    def init(*args, **kwargs):  # the real start, recorded: a local instance of at most 2 CPUs, no dashboard
+        inits.append(kwargs)
+        return real_init(*args, **kwargs)
+
+    monkeypatch.setattr(ray, "init", init)
+    runs = toy_grid("push-on-push", tmp_path, steps=200)  # Ray's start and stop are most of the time
     try:
         summary = run_sweep(runs, backend="ray", workers=2, show_progress=False)
     finally:
         if ray.is_initialized():
             ray.shutdown()
+    assert len(inits) == 1 and inits[0]["address"] == "local"
+    assert inits[0]["num_cpus"] <= 2 and inits[0]["include_dashboard"] is False
     assert {k: r["status"] for k, r in summary.runs.items()} == {r.key: "done" for r in runs}
     for r in runs:
-        assert json.loads((r.run_dir / "policy.json").read_text())["env_steps"] == 400
+        assert json.loads((r.run_dir / "policy.json").read_text())["env_steps"] == 200
     assert json.loads(summary.status_path.read_text())["backend"] == "ray"
     assert not ray.is_initialized()  # the sweep shut down the instance it started
 

@@ -51,10 +51,11 @@ def test_exported_policy_round_trip(tmp_path):
 
 
 def test_space_mismatch_names_source_and_dims(tmp_path):
-    path, _ = _export(tmp_path, obs_dim=11, act_dim=3)
+    path, _ = _export(tmp_path, obs_dim=11, act_dim=3, name="mismatched-policy")
     with pytest.raises(CuprlError, match=r"observation dim 11 .* 39") as e:
         load_source(str(path), 39, 4)
-    assert str(path) in str(e.value) or "p" in str(e.value)
+    # the message names the source (by its card's name, quoted), and is one line
+    assert str(e.value).startswith("source 'mismatched-policy': ") and "\n" not in str(e.value)
     with pytest.raises(CuprlError, match="action dim 4"):
         load_source("scripted:push-v3", 39, 2)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shlex
 import warnings
 
 import numpy as np
@@ -47,10 +48,24 @@ def test_card_numbers_meet_the_thresholds(task):
         assert card["max_abs_pre_tanh_mean"][where] <= MAX_ABS_MEAN[where]
     det, sto = card["eval"]["deterministic"], card["eval"]["stochastic"]
     assert det["episodes"] == sto["episodes"] == 50
-    assert det["success_rate"] >= 0.9
-    assert 0.0 <= sto["success_rate"] <= 1.0
-    assert card["command"].startswith("python benchmarks/make_sac_zoo.py --tasks " + task)
-    assert card["build_seconds"] > 0
+    assert det["success_rate"] >= 0.9 and card["eval"]["success_rate"] == det["success_rate"]
+    # CUP acts with the sources' samples, not their means: the sampled policy must solve the task too
+    assert sto["success_rate"] >= 0.9
+    for rate in (det["success_rate"], sto["success_rate"]):
+        assert abs(rate * 50 - round(rate * 50)) < 1e-9  # a count of 50 episodes
+    # the recorded command gives back the card's settings (benchmarks/make_sac_zoo.py's defaults otherwise)
+    argv = shlex.split(card["command"])
+    assert argv[:4] == ["python", "benchmarks/make_sac_zoo.py", "--tasks", task]
+    flags = dict(zip(argv[4::2], argv[5::2], strict=True))
+    assert set(flags) <= {"--seed", "--limit", "--log-std", "--target-log-pi", "--epochs", "--lr", "--dagger-rounds"}
+    if "--log-std" in flags:
+        assert float(flags["--log-std"]) == card["log_std"]
+    assert int(flags["--seed"]) == card["training"]["seed"]
+    assert float(flags.get("--limit", 2.0)) == card["limit_L"]
+    assert float(flags.get("--target-log-pi", 4.0)) == card["target_log_pi"]
+    assert int(flags.get("--epochs", 30)) == card["training"]["epochs"]
+    assert float(flags.get("--lr", 3e-4)) == card["training"]["lr"]
+    assert int(flags.get("--dagger-rounds", 0)) == card["training"].get("dagger_rounds", 0)
 
 
 @pytest.mark.parametrize("task", BUILT)

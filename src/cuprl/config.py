@@ -41,8 +41,9 @@ class SACConfig:
     """lower clamp of the actor's pre-tanh log-std"""
     log_std_max: float = 2.0
     """upper clamp of the actor's pre-tanh log-std"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16 runs network forward/backward under torch.autocast (AMX on recent Xeons); losses stay fp32"""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """bf16 runs network forward/backward under torch.autocast, losses in fp32; auto: bf16 only where this
+    machine has bf16 instructions and a timing of the run's shapes shows it faster (cuprl.precision)"""
 
 
 @dataclass
@@ -63,9 +64,11 @@ class CUPConfig:
     """exact: closed-form KL of the pre-tanh Gaussians summed over dims; authors: their code's formula"""
     guided_exploration: float = 0.0
     """beyond the paper (QMP/IOB idea): probability of acting with the guidance policy's sample"""
-    score_precision: Literal["fp32", "bf16"] = "bf16"
-    """precision of the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost): bf16 picks the
-    same guidance as fp32 as often as fp32 agrees with itself on fresh samples (benchmarks/results/score_precision)"""
+    score_precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """precision of the candidate-scoring critic pass (forward only, the bulk of CUP's extra cost); auto: bf16 only
+    where this machine runs it faster (cuprl.precision; 20-30x SLOWER on CPUs without AMX/AVX512-BF16). bf16
+    picks the same guidance as fp32 as often as fp32 agrees with itself on fresh samples
+    (benchmarks/results/score_precision)"""
     score_log_prob: Literal["tanh", "gaussian"] = "tanh"
     """log pi in Eq. (7)'s score: tanh = exact tanh-Gaussian (the paper); gaussian = pre-tanh density without
     the tanh term, as the authors' code scores sources (docs/design.md)"""
@@ -203,7 +206,7 @@ class TrainConfig:
     algo: AlgoName = "sac"
     """sac; cup; or the baselines multipolar, ptf, haar, mamba (cuprl.registry); all but sac need --sources"""
     preset: Literal["cpu", "paper"] = "cpu"
-    """defaults to start from: cpu (2-core machines, docs) or paper (the paper's table; GPUs)"""
+    """defaults to start from: cpu (2-core machines, docs) or paper (the paper's table and the authors' code; GPUs)"""
     steps: int = 200_000
     """total environment transitions"""
     seed: int = 0
@@ -222,6 +225,9 @@ class TrainConfig:
     """gradient steps after each step of all env copies (paper: 1 per 10 transitions)"""
     random_steps: int = 5_000
     """transitions of uniform-random actions before the policy acts (paper: 50k)"""
+    catch_up_updates: int = 0
+    """gradient updates run at once when the random phase ends, before the policy's first update of the loop
+    (the authors' code runs init_steps of them; not in the paper; docs/design.md). 0: none"""
     buffer_size: int = 1_000_000
     """replay capacity in transitions (at least --sac.batch-size)"""
     eval_every: int = 10_000
@@ -256,11 +262,17 @@ def preset(name: str, algo: str = "sac") -> TrainConfig:
         return TrainConfig(
             algo=algo,  # type: ignore[arg-type]
             preset="paper",
+            # The paper's table gives no total budget; 2M transitions is cuprl's choice. The authors' config
+            # (config/experiment/metaworld.yaml) has num_train_steps 1,000,000 loop steps of 10 env copies.
             steps=2_000_000,
             num_envs=10,
             updates_per_iteration=1,
             random_steps=50_000,
             eval_every=50_000,
+            # The authors' code (mtrl/experiment/multitask.py) runs init_steps = 5,000 updates at once when its
+            # 5,000 random loop steps (50k transitions) end: the updates 1-per-10-transitions would have made
+            # during the random phase. The paper does not mention it; the paper preset follows their code.
+            catch_up_updates=5_000,
             sac=SACConfig(hidden=(400, 400, 400), batch_size=1280),
             cup=CUPConfig(kl_start=500_000),
         )

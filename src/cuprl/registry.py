@@ -17,6 +17,9 @@ from typing import Any, Literal
 
 OFF_POLICY = "cuprl.training.loop:Trainer"
 ON_POLICY = "cuprl.training.onpolicy:OnPolicyTrainer"
+GROUPED = "cuprl.training.group:GroupOfOne"
+"""SAC and CUP: the stacked learner of cuprl.learners.grouped, whose group of one is a single run (`--seed N`)
+and which trains many seeds in one process (`--seeds`)"""
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,11 @@ class Method:
     def on_policy(self) -> bool:
         return self.trainer == ON_POLICY
 
+    @property
+    def grouped(self) -> bool:
+        """Trains several seeds in one process (`cuprl train --seeds`)."""
+        return self.trainer == GROUPED
+
     def build_learner(self, cfg: Any, obs_dim: int, act_dim: int, sources: list) -> Any:
         return _resolve(self.build)(cfg, obs_dim, act_dim, sources)
 
@@ -62,12 +70,12 @@ _SAC_LRS = {"actor_opt": "sac.actor_lr", "critic_opt": "sac.critic_lr", "alpha_o
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("sac", "SAC", "Haarnoja et al., ICML 2018",
            "no sources: the base learner every other off-policy method extends",
-           "cuprl.learners.sac:build", uses_sources=False, config_section="sac", optimizer_lrs=_SAC_LRS,
-           docs="docs/design.md"),
+           "cuprl.learners.sac:build", trainer=GROUPED, uses_sources=False, config_section="sac",
+           optimizer_lrs=_SAC_LRS, docs="docs/design.md"),
     Method("cup", "CUP", "Zhang, Li, Zhang, NeurIPS 2022",
            "the critic picks the best candidate per state; the actor loss gains beta_s * KL to that guidance",
-           "cuprl.learners.cup:build", config_section="cup", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.4,
-           docs="docs/design.md"),
+           "cuprl.learners.cup:build", trainer=GROUPED, config_section="cup", optimizer_lrs=_SAC_LRS,
+           cost_vs_sac=1.4, docs="docs/design.md"),
     Method("multipolar", "MULTIPOLAR", "Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020",
            "the actor's mean is a learned weighting of the source actions plus a residual",
            "cuprl.learners.multipolar:build", config_section="multipolar", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.01),
@@ -108,10 +116,12 @@ def methods_table() -> str:
     assert all("|" not in m.summary for m in METHODS.values()), "a summary with | breaks the table"
     lines = ["| `--algo` | method | paper | trainer | needs `--sources` | options | documented in |",
              "|---|---|---|---|---|---|---|"]
+    kinds = {ON_POLICY: "on-policy", OFF_POLICY: "off-policy, one run per process",
+             GROUPED: "off-policy, seeds stacked in one process"}
     for m in METHODS.values():
         opts = f"`--{m.config_section}.*`" if m.config_section else ""
         lines.append(f"| `{m.name}` | {m.title}: {m.summary} | {m.reference} | "
-                     f"{'on-policy' if m.on_policy else 'off-policy'} | {'yes' if m.uses_sources else 'no'} | "
+                     f"{kinds[m.trainer]} | {'yes' if m.uses_sources else 'no'} | "
                      f"{opts} | `{m.docs}` |")
     return "\n".join(lines)
 

@@ -21,6 +21,9 @@ MAX_SEED = 2**63 - 1
 MAX_NETWORK_PARAMS = 500_000_000
 """the largest MLP a card or --*.hidden may ask for (2 GB of fp32 weights); wider is a typo"""
 MAX_WIDTH = 1 << 20
+MAX_NUM_ENVS = 256
+"""env copies are stepped one after another in one process: more add no speed, only memory (100000
+Meta-World copies exhaust it, and MuJoCo aborts)"""
 
 
 def flag(name: str) -> str:
@@ -89,6 +92,13 @@ def check_hidden(name: str, hidden: Any, allow_empty: bool = False) -> None:
         )
 
 
+def check_run_dir(run_dir: Any) -> None:
+    """--run-dir: left out (None: runs/TASK-ALGO-sSEED) or a non-empty path."""
+    if run_dir is not None and not str(run_dir).strip():
+        raise CuprlError(f"--run-dir must name a folder, got {str(run_dir)!r}; leave it out for "
+                         "runs/TASK-ALGO-sSEED")
+
+
 def check_log_std_bounds(prefix: str, lo: Any, hi: Any) -> None:
     check_finite(f"{prefix}log_std_min", lo)
     check_finite(f"{prefix}log_std_max", hi)
@@ -129,9 +139,13 @@ def _all_floats_finite(cfg: Any, prefix: str = "") -> None:
 def validate_train_config(cfg: Any) -> None:
     """One-line CuprlError for the first value of `cfg` (a TrainConfig) no run can use."""
     check_seed("seed", cfg.seed)
+    check_run_dir(cfg.run_dir)
     for name in ("steps", "num_envs", "eval_every", "eval_episodes", "buffer_size"):
         check_positive_int(name, getattr(cfg, name))
-    for name in ("updates_per_iteration", "random_steps"):
+    if cfg.num_envs > MAX_NUM_ENVS:
+        raise CuprlError(f"--num-envs must be at most {MAX_NUM_ENVS}, got {cfg.num_envs} (the copies are stepped "
+                         "one after another: more of them add memory, not speed)")
+    for name in ("updates_per_iteration", "random_steps", "catch_up_updates"):
         check_positive_int(name, getattr(cfg, name), minimum=0)
     if cfg.checkpoint_every is not None:
         if not isinstance(cfg.checkpoint_every, int) or cfg.checkpoint_every <= 0:

@@ -45,16 +45,16 @@ How a zoo policy is made (`make_zoo_policy`, CLI `cuprl sources make TASK`):
    to compare with (it is 0.92 on peg-insert-side, 0.98 on shelf-place).
 
 Every env seed is `derive_seed(seed, tag, ...)`; with one torch thread the whole make is repeatable.
+The rollouts, the evaluation, the seed tags and the recorded versions are shared with the SAC-like
+builder (cuprl.sources.sac_like) and live in cuprl.sources.rollouts; `evaluate_actor` is re-exported here.
 """
 
 from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from importlib import metadata
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -67,11 +67,17 @@ from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.policies.export import read_card, save_policy
 from cuprl.policies.networks import TanhGaussianActor, mlp
-from cuprl.sources.scripted import scripted_actions, scripted_expert
+from cuprl.sources.rollouts import (
+    EPISODE_STEPS,
+    EVAL_TAG,
+    TRAIN_TAG,
+    build_versions,
+    evaluate_actor,
+    labelled_rollouts,
+)
+from cuprl.sources.scripted import scripted_expert
 from cuprl.sources.zoo import MADE_BY, ZooConfig, default_config, make_command, zoo_out_path
 
-EPISODE_STEPS = 500
-_TRAIN_TAG, _EVAL_TAG = 1, 2  # derive_seed tags: training and evaluation envs never share a seed
 _ATANH_LIMIT = 1.0 - 1e-3
 
 
@@ -157,73 +163,6 @@ class _Student(nn.Module):
         return actor.eval()
 
 
-@dataclass
-class _Rollouts:
-    obs: np.ndarray  # (N, obs_dim) visited states
-    labels: np.ndarray  # (N, act_dim) the expert's clean action at each
-    successes: list[float]
-    returns: list[float]
-    noiseless_successes: list[float]
-
-
-def _rollout(
-    envs: list,
-    expert,
-    policy: Callable[[np.ndarray], np.ndarray] | None,
-    episodes: int,
-    noise: Callable[[int], float],
-    rng: np.random.Generator,
-    stop_after_success: int | None,
-) -> _Rollouts:
-    """Run `episodes` episodes on `envs` in lockstep waves; label every state with the expert.
-
-    `policy` None means the expert acts itself. `noise(episode_index)` is the std of the Gaussian
-    added to the executed action. `stop_after_success` None runs full 500-step episodes.
-    """
-    all_obs, all_labels, successes, returns, clean = [], [], [], [], []
-    done_episodes = 0
-    while done_episodes < episodes:
-        wave = min(len(envs), episodes - done_episodes)
-        stds = np.array([noise(done_episodes + i) for i in range(wave)])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            obs = np.stack([np.asarray(envs[i].reset()[0], dtype=np.float64) for i in range(wave)])
-        active = np.ones(wave, dtype=bool)
-        success_at = np.full(wave, -1)
-        ret = np.zeros(wave)
-        for t in range(EPISODE_STEPS):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            labels = scripted_actions(expert, obs[idx]).astype(np.float64)
-            all_obs.append(obs[idx].astype(np.float32))
-            all_labels.append(labels.astype(np.float32))
-            actions = labels if policy is None else policy(obs[idx])
-            actions = actions + stds[idx, None] * rng.standard_normal(actions.shape)
-            actions = np.clip(actions, -1.0, 1.0)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                for j, i in enumerate(idx):
-                    o, r, term, trunc, info = envs[i].step(actions[j].astype(np.float32))
-                    obs[i] = o
-                    ret[i] += float(r)
-                    if success_at[i] < 0 and float(info.get("success", 0.0)) > 0:
-                        success_at[i] = t
-                    finished = term or trunc or t == EPISODE_STEPS - 1
-                    if stop_after_success is not None and success_at[i] >= 0:
-                        finished = finished or t - success_at[i] >= stop_after_success
-                    if finished:
-                        active[i] = False
-        for i in range(wave):
-            s = float(success_at[i] >= 0)
-            successes.append(s)
-            returns.append(float(ret[i]))
-            if stds[i] == 0:
-                clean.append(s)
-        done_episodes += wave
-    return _Rollouts(np.concatenate(all_obs), np.concatenate(all_labels), successes, returns, clean)
-
-
 def _fit(
     student: _Student,
     opt: torch.optim.Optimizer,
@@ -270,57 +209,6 @@ def _fit(
     return mse_sum / steps_per_epoch, nll_sum / steps_per_epoch
 
 
-def evaluate_actor(
-    actor: TanhGaussianActor | None, task: str, seed: int, episodes: int = 50, num_envs: int = 10
-) -> dict[str, float]:
-    """Success rate (success at any step) and mean return of tanh(mean) over fresh-goal 500-step episodes.
-
-    `actor` None evaluates the scripted expert itself on the same episodes: the ceiling a distilled
-    student can be expected to reach. Env copy i is seeded with derive_seed(seed, EVAL_TAG, i), a
-    stream no training env draws from.
-    """
-    envs = [make_env(task, derive_seed(seed, _EVAL_TAG, i)) for i in range(min(num_envs, episodes))]
-    if actor is None:
-        expert, policy = scripted_expert(task), None
-    else:
-        expert = _NullExpert(actor.act_dim)
-
-        @torch.no_grad()
-        def policy(obs: np.ndarray) -> np.ndarray:
-            out = actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=True)
-            return out.numpy().astype(np.float64)
-
-    r = _rollout(envs, expert, policy, episodes, lambda _: 0.0, np.random.default_rng(0), None)
-    for env in envs:
-        env.close()
-    return {
-        "episodes": episodes,
-        "success_rate": float(np.mean(r.successes)),
-        "mean_return": float(np.mean(r.returns)),
-    }
-
-
-class _NullExpert:
-    """Stands in for the expert when evaluating: no labels are needed, so none are computed."""
-
-    def __init__(self, act_dim: int):
-        self.act_dim = act_dim
-
-    def get_action(self, obs: np.ndarray) -> np.ndarray:
-        return np.zeros(self.act_dim, dtype=np.float32)
-
-
-def _versions() -> dict[str, str]:
-    import cuprl
-
-    out = {"cuprl": cuprl.__version__, "torch": torch.__version__, "numpy": np.__version__}
-    try:
-        out["metaworld"] = metadata.version("metaworld")
-    except metadata.PackageNotFoundError:
-        out["metaworld"] = "unknown"
-    return out
-
-
 def make_zoo_policy(
     task: str,
     out_path: str | Path,
@@ -343,16 +231,16 @@ def make_zoo_policy(
     start = time.perf_counter()
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    rng = np.random.default_rng(derive_seed(seed, _TRAIN_TAG))
+    rng = np.random.default_rng(derive_seed(seed, TRAIN_TAG))
     expert = scripted_expert(task)
-    envs = [make_env(task, derive_seed(seed, _TRAIN_TAG, i)) for i in range(config.num_envs)]
+    envs = [make_env(task, derive_seed(seed, TRAIN_TAG, i)) for i in range(config.num_envs)]
     obs_dim = int(np.prod(envs[0].observation_space.shape))
     act_dim = int(np.prod(envs[0].action_space.shape))
 
     def stamp() -> str:
         return f"[{task} {time.perf_counter() - start:6.1f}s]"
 
-    r0 = _rollout(
+    r0 = labelled_rollouts(
         envs,
         expert,
         None,
@@ -380,7 +268,7 @@ def make_zoo_policy(
         if last:
             break
         rnd += 1
-        r = _rollout(
+        r = labelled_rollouts(
             envs,
             expert,
             student.act,
@@ -433,7 +321,7 @@ def make_zoo_policy(
             "expert_round_success": float(np.mean(r0.successes)),
             "dagger_rounds": rounds_log,
             "loss": "MSE(tanh(mean), expert action) + 0.01 * NLL of pre-tanh residual with std floor",
-            "train_env_seeds": f"derive_seed({seed}, {_TRAIN_TAG}, i) for i < {config.num_envs}",
+            "train_env_seeds": f"derive_seed({seed}, {TRAIN_TAG}, i) for i < {config.num_envs}",
             "seconds": round(time.perf_counter() - start, 1),
         },
         "eval": {
@@ -443,9 +331,9 @@ def make_zoo_policy(
             "expert_mean_return": ev_expert["mean_return"],
             "episode_steps": EPISODE_STEPS,
             "success": "info['success'] true at any step",
-            "env_seeds": f"derive_seed({eval_seed}, {_EVAL_TAG}, i) for i < {n_eval_envs}",
+            "env_seeds": f"derive_seed({eval_seed}, {EVAL_TAG}, i) for i < {n_eval_envs}",
         },
-        "versions": _versions(),
+        "versions": build_versions(),
         "make_seconds": round(time.perf_counter() - start, 1),
     }
     weights_path, card_path = save_policy(weights_path, actor, card)

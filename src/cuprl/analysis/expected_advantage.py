@@ -20,13 +20,18 @@ from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners import make_learner
 from cuprl.learners.cup import CUPLearner, candidate_scores
+from cuprl.learners.grouped import load_into_single
+from cuprl.sources.base import SourcePolicy
 from cuprl.sources.specs import load_sources
 from cuprl.training.evaluate import EVAL_TAG
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_config
 
 
-def load_cup_learner(run_dir: Path) -> tuple[CUPLearner, dict]:
-    """The CUP learner of a run, restored from its latest checkpoint, and the run's config dict."""
+def load_cup_learner(run_dir: Path, sources: list[SourcePolicy] | None = None) -> tuple[CUPLearner, dict]:
+    """The CUP learner of a run, restored from its latest checkpoint, and the run's config dict.
+
+    `sources`: the run's source objects, for a run trained with SourcePolicy objects rather than specs
+    (its config.json names no specs to rebuild them from); None loads them from the saved specs."""
     saved = read_config(run_dir)
     cfg = from_dict(saved["config"])
     if cfg.algo != "cup":
@@ -35,9 +40,14 @@ def load_cup_learner(run_dir: Path) -> tuple[CUPLearner, dict]:
     if ckpt is None:
         raise CuprlError(f"{run_dir} has no checkpoint")
     spec = saved["env_spec"]
-    sources = load_sources(cfg.source_specs(), spec["observation_dim"], spec["action_dim"])
+    if sources is None:
+        sources = load_sources(cfg.source_specs(), spec["observation_dim"], spec["action_dim"])
     learner = make_learner(cfg, spec["observation_dim"], spec["action_dim"], sources)
-    learner.load_state_dict(load_checkpoint(ckpt)["learner"])
+    state = load_checkpoint(ckpt)["learner"]
+    if state.get("layout") == "stacked-v1":  # SAC and CUP runs (cuprl.learners.grouped): one run's slice
+        load_into_single(learner, state)
+    else:
+        learner.load_state_dict(state)
     return learner, saved  # type: ignore[return-value]
 
 
@@ -46,14 +56,16 @@ SCORE_CHUNK = 64  # states per batched scoring call (bounds memory: states x sam
 
 
 @torch.no_grad()
-def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 32) -> list[dict[str, float]]:
+def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 32,
+                     sources: list[SourcePolicy] | None = None) -> list[dict[str, float]]:
     """Roll out one deterministic evaluation episode of the run's final policy, then score every state.
 
     The episode (env seed of the run's first evaluation episode) is played first; the states are then
     scored in batches of SCORE_CHUNK with Eq. (7)'s `candidate_scores` and a generator seeded from
-    the seed, so the result does not depend on the caller's global torch RNG.
+    the seed, so the result does not depend on the caller's global torch RNG. `sources`: as in
+    `load_cup_learner`.
     """
-    learner, saved = load_cup_learner(Path(run_dir))
+    learner, saved = load_cup_learner(Path(run_dir), sources)
     cfg = saved["config"]
     seed = cfg["seed"] if seed is None else seed
     env = make_env(cfg["task"], derive_seed(seed, EVAL_TAG, 0), fixed_goals=cfg.get("fixed_goals", False))

@@ -51,8 +51,8 @@ class ExperimentArgs:
     """episodes per evaluation"""
     device: str = "cpu"
     """torch device of every run, e.g. cuda"""
-    precision: Annotated[Literal["fp32", "bf16"] | None, hint("the preset's, fp32", "{fp32,bf16}")] = None
-    """network compute precision; bf16 = autocast"""
+    precision: Annotated[Literal["auto", "fp32", "bf16"] | None, hint("the preset's, auto", "{auto,fp32,bf16}")] = None
+    """network compute precision; bf16 = autocast; auto = bf16 where this machine runs it faster (cuprl.precision)"""
     gpus_per_run: Annotated[float | None, hint("1 with --device cuda, else 0", "FLOAT")] = None
     """ray: GPUs each task reserves (0.25 packs 4 per GPU)"""
     ea: bool = True
@@ -100,7 +100,8 @@ def estimate_line(planned, workers: int | None) -> str:
         ckpt = latest_checkpoint(spec.run_dir) if state == "resume" else None
         if ckpt is not None:
             done = int(ckpt.stem.split("_")[1])
-        rate = SAC_STEPS_PER_S.get((c.preset, c.sac.precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
+        precision = c.sac.precision.replace("auto", "fp32")  # the rates were measured in fp32 and bf16
+        rate = SAC_STEPS_PER_S.get((c.preset, precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
         seconds += max(c.steps - done, 0) / rate
         todo += 1
     if not todo:

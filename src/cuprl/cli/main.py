@@ -21,6 +21,8 @@ CLI = Group(
         Command("eval", "evaluate a run's exported policy; optionally record a video", "cuprl.cli.eval_cmd:main"),
         Command("analyze-ea", "each source's expected advantage along an episode (CSV + PNG)",
                 "cuprl.cli.analyze_cmd:main"),
+        Command("rank-sources", "which source policies help a target: a report in minutes",
+                "cuprl.cli.rank_cmd:main"),
         Command("demo", "CUP vs SAC on Meta-World with zoo sources: report and verdict", "cuprl.cli.demo_cmd:main"),
         Command("experiment", "run one of the paper's experiments (a grid of runs), local or Ray",
                 "cuprl.cli.experiment_cmd:main"),

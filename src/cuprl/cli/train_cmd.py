@@ -25,6 +25,11 @@ Examples:
 other option overrides it. The run directory gets config.json, metrics.csv, tb/, checkpoints/ and
 the exported policy.safetensors + policy.json.
 
+--seeds 0,1,2,3,4,5 trains those seeds of SAC or CUP in one process, their networks stacked (one batched
+matrix product per layer, one optimiser step for all): each run is written to RUN_DIR/s<seed> (default
+RUN_DIR runs/TASK-ALGO) exactly as `--seed N` alone would write it, and each can be resumed, evaluated and
+reported on its own. `--seeds ... --resume` continues such a group.
+
 --resume continues the run in --run-dir with its saved settings. Options given with it may change
 --steps, --eval-every, --eval-episodes, --checkpoint-every, the learning rates (--sac.actor-lr,
 --sac.critic-lr, --sac.alpha-lr and the baselines' *-lr), --device, --torch-threads and --progress
@@ -48,6 +53,51 @@ def _peek(argv: Sequence[str], option: str, default: str) -> str:
     return value
 
 
+def split_seeds(argv: Sequence[str]) -> tuple[list[int] | None, list[str]]:
+    """`--seeds 0,1,2` (or `--seeds=0-5`) taken out of argv: (the seeds, the rest), (None, argv) without it."""
+    rest, value = [], None
+    it = iter(range(len(argv)))
+    for i in it:
+        arg = argv[i]
+        if arg == "--seeds":
+            if i + 1 >= len(argv):
+                raise CuprlError("--seeds needs a value, e.g. --seeds 0,1,2 or --seeds 0-5")
+            value = argv[i + 1]
+            next(it, None)
+        elif arg.startswith("--seeds="):
+            value = arg.partition("=")[2]
+        else:
+            rest.append(arg)
+    if value is None:
+        return None, rest
+    seeds: list[int] = []
+    try:
+        for part in value.replace(" ", "").split(","):
+            lo, dash, hi = part.partition("-")
+            seeds += list(range(int(lo), int(hi) + 1)) if dash else [int(part)]
+    except ValueError:
+        raise CuprlError(f"--seeds takes seeds like 0,1,2 or 0-5, got {value!r}") from None
+    if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
+        raise CuprlError(f"--seeds takes distinct seeds >= 0 like 0,1,2 or 0-5, got {value!r}")
+    if any(a == "--seed" or a.startswith("--seed=") for a in rest):
+        raise CuprlError("give either --seed N (one run) or --seeds LIST (several in one process), not both")
+    return seeds, rest
+
+
+def parse_group(argv: Sequence[str]) -> list[TrainConfig] | None:
+    """The configs of `cuprl train --seeds LIST ARGV` (None without --seeds): ARGV's config at each seed,
+    in RUN_DIR/s<seed>; with --resume each run directory's saved config, as for one run."""
+    seeds, rest = split_seeds(argv)
+    if seeds is None:
+        return None
+    from cuprl.training.group import group_configs
+    cfg = parse([a for a in rest if a != "--resume"] if "--resume" in rest else rest)
+    cfgs = group_configs(cfg, seeds, cfg.run_dir)
+    if "--resume" in rest:  # each run directory's saved config, with the options given now on top
+        cfgs = [resumed_config(dataclasses.replace(c, resume=True), rest) for c in cfgs]
+    return cfgs
+
+
 def parse(argv: Sequence[str]) -> TrainConfig:
     """The config of `cuprl train ARGV`. With --resume: the saved run's config, overridden by each
     option given now (the trainer then refuses the overrides a resume cannot take)."""
@@ -66,7 +116,9 @@ def resumed_config(cfg: TrainConfig, argv: Sequence[str]) -> TrainConfig:
     from pathlib import Path
 
     from cuprl.training.rundir import default_run_dir, read_config
+    from cuprl.validation import check_run_dir
 
+    check_run_dir(cfg.run_dir)
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
     if not (run_dir / "config.json").is_file():
         raise CuprlError(f"--resume: {run_dir} holds no run to resume (no config.json); pass the --run-dir of a run")
@@ -78,20 +130,89 @@ def resumed_config(cfg: TrainConfig, argv: Sequence[str]) -> TrainConfig:
     return dataclasses.replace(cfg, run_dir=str(run_dir), resume=True)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that the run stops where Ctrl-C would (nothing half-written)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    cfg = parse(argv)  # before the training loop's import: `--help` and parse errors pay for no torch
+    group = parse_group(argv)  # before the training loop's import: `--help` and parse errors pay for no torch
+    if group is not None:
+        return main_group(group)
+    cfg = parse(argv)
+    import signal
+    import threading
+
     from cuprl.training.loop import train
     from cuprl.training.skeleton import validate_config
     from cuprl.validation import config_warnings
 
-    validate_config(cfg, sources_given=False)  # a refused config prints its one error line, no warnings first
-    for w in config_warnings(cfg):
-        print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
-    summary = train(cfg)
+    validate_config(cfg, sources_given=False)
+
+    def warn(trainer: object) -> None:  # once every start-up check passed: a refused run prints its error alone
+        for w in config_warnings(getattr(trainer, "cfg", cfg)):
+            print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
+
+    on_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main_thread else None
+    try:
+        summary = train(cfg, on_start=warn)
+    except Terminated:
+        print(f"cuprl: {terminated_line(cfg)}", file=sys.stderr, flush=True)
+        return 128 + signal.SIGTERM
+    finally:
+        if on_main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
     from cuprl.training.progress import success_text
 
     shown = success_text(summary.get("success_rate", float("nan")), ", ")
     print(f"done: {summary['step']} steps, {shown}return {summary.get('return', float('nan')):.1f} -> "
           f"{summary['run_dir']}")
+    return 0
+
+
+def terminated_line(cfg: TrainConfig) -> str:
+    """What a run stopped by SIGTERM says: where it can resume from."""
+    from pathlib import Path
+
+    from cuprl.training.rundir import default_run_dir, latest_checkpoint
+
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+    ckpt = latest_checkpoint(run_dir) if run_dir.is_dir() else None
+    if ckpt is None:
+        return (f"stopped by SIGTERM before the first checkpoint of {run_dir}; rerunning the same command "
+                "starts it again")
+    return (f"stopped by SIGTERM; {run_dir} resumes from its checkpoint {ckpt.name} with "
+            f"`cuprl train --run-dir {run_dir} --resume`")
+
+
+def main_group(cfgs: list[TrainConfig]) -> int:
+    """`cuprl train --seeds`: the runs of `cfgs` in one process (cuprl.training.group)."""
+    import signal
+
+    from cuprl.training.group import train_group
+    from cuprl.training.progress import success_text
+    from cuprl.validation import config_warnings
+
+    def warn(trainer: object) -> None:
+        for w in config_warnings(getattr(trainer, "cfg", cfgs[0])):
+            print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
+
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        summaries = train_group(cfgs, on_start=warn)
+    except Terminated:
+        for c in cfgs:
+            print(f"cuprl: {terminated_line(c)}", file=sys.stderr, flush=True)
+        return 128 + signal.SIGTERM
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+    for c, summary in zip(cfgs, summaries, strict=True):
+        shown = success_text(summary.get("success_rate", float("nan")), ", ")
+        print(f"done: seed {c.seed}, {summary['step']} steps, {shown}return "
+              f"{summary.get('return', float('nan')):.1f} -> {summary['run_dir']}")
     return 0

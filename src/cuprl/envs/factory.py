@@ -83,8 +83,9 @@ def validate_task(task: str) -> None:
         return
     candidates = list(list_metaworld_tasks()) + list(gym.registry.keys())
     close = difflib.get_close_matches(task, candidates, n=4, cutoff=0.5)
-    hint = f"did you mean {', '.join(close)}?" if close else "see `cuprl tasks` for Meta-World names"
-    raise CuprlError(f"unknown task {task!r}: not a Meta-World v3 task or Gymnasium id; {hint}")
+    hint = f"did you mean {', '.join(close)}? " if close else ""
+    raise CuprlError(f"unknown task {task!r}: not a Meta-World v3 task or Gymnasium id; {hint}"
+                     "(`cuprl tasks` lists the Meta-World names)")
 
 
 def _set_camera(env: gym.Env, size: int, camera: str) -> None:

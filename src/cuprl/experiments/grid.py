@@ -225,8 +225,8 @@ def expand(
 ) -> list[RunSpec]:
     """Every run of experiment `name`, as full TrainConfigs under OUT/<experiment>/...
 
-    `precision` (fp32 or bf16) is the networks' compute precision, the one SAC setting worth
-    changing per machine (bf16 autocast is faster on CPUs with AMX and on recent GPUs).
+    `precision` (auto, fp32 or bf16) is the networks' compute precision (the preset's default, auto,
+    picks bf16 autocast only where the machine runs it faster: CPUs with AMX, recent GPUs).
     `tasks` replaces the experiment's targets and `methods` keeps only the named method columns
     (variant names, e.g. cup,sac), so a machine can run part of a grid. `eval_every` overrides the
     preset's evaluation interval (short runs want more points on their curves), `eval_episodes` the
@@ -240,8 +240,8 @@ def expand(
     these clamps never bind.
     """
     exp = get_experiment(name)
-    if precision not in (None, "fp32", "bf16"):
-        raise CuprlError(f"--precision must be fp32 or bf16, got {precision!r}")
+    if precision not in (None, "auto", "fp32", "bf16"):
+        raise CuprlError(f"--precision must be auto, fp32 or bf16, got {precision!r}")
     if isinstance(seeds, int) or seeds is None:
         n = DEFAULT_SEEDS if seeds is None else seeds
         if n <= 0:
@@ -266,6 +266,14 @@ def expand(
     task_list = tuple(tasks) if tasks is not None else exp.tasks
     if not task_list:
         raise CuprlError("--tasks needs at least one task")
+    if tasks is not None:  # before anything is priced, written or trained
+        from cuprl.envs.factory import validate_task
+
+        for task in task_list:
+            try:
+                validate_task(task)
+            except CuprlError as e:
+                raise CuprlError(f"--tasks: {e}") from None
     runs = []
     for seed in seed_list:
         for task in task_list:

@@ -23,9 +23,16 @@ from typing import TYPE_CHECKING
 
 from cuprl.errors import CuprlError
 from cuprl.experiments.grid import RunSpec
-from cuprl.experiments.sweep_backends import Backend, LocalBackend, RayBackend, default_workers, make_backend
+from cuprl.experiments.sweep_backends import (
+    Backend,
+    LocalBackend,
+    RayBackend,
+    default_workers,
+    make_backend,
+    require_ray,
+)
 from cuprl.experiments.sweep_display import SweepDisplay, eta_line
-from cuprl.experiments.sweep_scheduler import schedule
+from cuprl.experiments.sweep_scheduler import pack_jobs, schedule
 from cuprl.experiments.sweep_state import (
     EXPERIMENT_FILE,
     FINAL_STATES,
@@ -40,15 +47,15 @@ from cuprl.experiments.sweep_state import (
     start_summary,
     sweep_root,
 )
-from cuprl.experiments.sweep_worker import ProgressFn, execute_run, lock_run_dir
+from cuprl.experiments.sweep_worker import ProgressFn, execute_job, execute_run, lock_run_dir
 
 if TYPE_CHECKING:
     from rich.console import Console
 
 __all__ = [
     "EXPERIMENT_FILE", "FINAL_STATES", "STATUS_FILE", "Backend", "LocalBackend", "ProgressFn", "RayBackend",
-    "SweepSummary", "config_conflict", "default_workers", "eta_line", "execute_run", "finished_steps",
-    "lock_run_dir", "plan", "run_state", "run_sweep", "stale_status", "sweep_root",
+    "SweepSummary", "config_conflict", "default_workers", "eta_line", "execute_job", "execute_run", "finished_steps",
+    "lock_run_dir", "pack_jobs", "plan", "run_state", "run_sweep", "stale_status", "sweep_root",
 ]
 
 
@@ -61,8 +68,12 @@ def run_sweep(
     ea: bool = True,
     show_progress: bool = True,
     console: Console | None = None,
+    pack: bool = True,
 ) -> SweepSummary:
     """Train every run not finished yet; returns when all are done or failed.
+
+    `pack`: runs that differ only in their seed train together in one process, their networks stacked
+    (`sweep_scheduler.pack_jobs`); False gives every run a process of its own.
 
     Finished runs are skipped, interrupted ones resumed, and each failure is recorded in
     OUT/<experiment>/sweep_status.json (with its error) while the other runs continue.
@@ -75,6 +86,8 @@ def run_sweep(
         raise CuprlError(f"unknown backend {backend!r}; choose local or ray")
     if workers is not None and workers <= 0:
         raise CuprlError(f"--workers must be positive, got {workers}")
+    if backend == "ray":
+        require_ray()  # before the status file is written
     console = console or Console(stderr=True, soft_wrap=True)
     root = sweep_root(runs)
     specs = {r.key: r for r in runs}
@@ -94,7 +107,8 @@ def run_sweep(
         gpus_per_run = 1.0 if runs[0].config.device.startswith("cuda") else 0.0
     be = make_backend(backend, workers, address, gpus_per_run, ea)
     display.starting(experiment, root, summary, be)
+    jobs = pack_jobs(specs, todo, workers or default_workers()) if pack else list(todo)
     with display:
-        schedule(summary, specs, todo, be, display)
+        schedule(summary, specs, jobs, be, display)
     display.ended(experiment, summary)
     return summary

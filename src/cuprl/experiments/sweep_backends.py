@@ -1,9 +1,10 @@
-"""How a sweep launches its runs: a pool of spawned local processes, or Ray tasks.
+"""How a sweep launches its jobs: a pool of spawned local processes, or Ray tasks.
 
-Both backends offer the same four calls to the scheduler (`submit`, `poll`, `in_flight`, `stop` /
-`close`) and report each run's progress and result as plain data. Failures stay local: an
-exception inside a run comes back as its result (`sweep_worker.execute_run`), and a process or
-task that dies outright is turned into a failed result here, so the other runs go on.
+A job is one run, or several seeds of one config that train together in stacked networks
+(`sweep_worker.execute_job`; the scheduler packs them). Both backends offer the same four calls to the
+scheduler (`submit`, `poll`, `in_flight`, `stop` / `close`) and report each run's progress and result as
+plain data. Failures stay local: an exception inside a job comes back as its runs' results, and a process
+or task that dies outright is turned into failed results here, so the other jobs go on.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ from typing import Any, Protocol
 from cuprl.config import to_dict
 from cuprl.errors import CuprlError
 from cuprl.experiments.grid import RunSpec
-from cuprl.experiments.sweep_worker import execute_run
+from cuprl.experiments.sweep_worker import execute_job
 
 Progress = dict[str, tuple[int, "float | None"]]  # run key -> (env step, last evaluation's success)
-Results = dict[str, dict]  # run key -> execute_run's result
+Results = dict[str, dict]  # run key -> its result (sweep_worker.execute_job)
 UNLIMITED = 1_000_000  # a Ray cluster's own resources limit what runs at once
 
 
@@ -36,9 +37,9 @@ class Backend(Protocol):
     """What the scheduler needs from a backend."""
 
     name: str
-    capacity: int  # runs at once
+    capacity: int  # jobs at once
 
-    def submit(self, spec: RunSpec) -> None: ...
+    def submit(self, job: list[RunSpec]) -> None: ...
 
     def poll(self, timeout: float) -> tuple[Progress, Results]: ...
 
@@ -74,27 +75,28 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _local_child(cfg_dict: dict, meta: dict, key: str, queue, ea: bool, parent_pid: int) -> None:
+def _local_child(cfg_dicts: list[dict], metas: list[dict], keys: list[str], queue, ea: bool, parent_pid: int) -> None:
     import signal
 
     # Ctrl-C goes to the whole process group; the driver alone handles it and stops its children.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
-    last = [0.0]
+    last: dict[str, float] = {}
 
-    def report(step: int, success: float | None) -> None:
+    def report(key: str, step: int, success: float | None) -> None:
         if os.getppid() != parent_pid:
-            os._exit(1)  # orphaned: the checkpoint is kept, and the next sweep resumes from it
+            os._exit(1)  # orphaned: the checkpoints are kept, and the next sweep resumes from them
         now = time.monotonic()
-        if step == 0 or now - last[0] >= 0.5:
-            last[0] = now
+        if step == 0 or now - last.get(key, 0.0) >= 0.5:
+            last[key] = now
             queue.put(("progress", key, int(step), success))
 
-    queue.put(("result", key, execute_run(cfg_dict, meta, report, ea)))
+    for key, result in execute_job(cfg_dicts, metas, keys, report, ea).items():
+        queue.put(("result", key, result))
 
 
 class LocalBackend:
-    """One spawned process per run, at most `workers` at a time (spawn: no forked torch/MuJoCo state)."""
+    """One spawned process per job, at most `workers` at a time (spawn: no forked torch/MuJoCo state)."""
 
     name = "local"
 
@@ -102,15 +104,18 @@ class LocalBackend:
         self.capacity = workers or default_workers()
         self.ctx = mp.get_context("spawn")
         self.queue = self.ctx.Queue()
-        self.procs: dict[str, Any] = {}
-        self.dead_since: dict[str, float] = {}
+        self.procs: dict[tuple[str, ...], Any] = {}  # a job's run keys -> its process
+        self.waiting: dict[tuple[str, ...], set[str]] = {}  # the keys of each job without a result yet
+        self.dead_since: dict[tuple[str, ...], float] = {}
         self.ea = ea
 
-    def submit(self, spec: RunSpec) -> None:
-        p = self.ctx.Process(target=_local_child, args=(to_dict(spec.config), spec.meta(), spec.key, self.queue,
-                                                         self.ea, os.getpid()), name=f"cuprl-{spec.key}")
+    def submit(self, job: list[RunSpec]) -> None:
+        keys = tuple(spec.key for spec in job)
+        p = self.ctx.Process(target=_local_child, args=([to_dict(s.config) for s in job], [s.meta() for s in job],
+                                                         list(keys), self.queue, self.ea, os.getpid()),
+                             name=f"cuprl-{keys[0]}" + (f"+{len(keys) - 1}" if len(keys) > 1 else ""))
         p.start()
-        self.procs[spec.key] = p
+        self.procs[keys], self.waiting[keys] = p, set(keys)
 
     def poll(self, timeout: float) -> tuple[Progress, Results]:
         progress: Progress = {}
@@ -127,23 +132,25 @@ class LocalBackend:
                 results[msg[1]] = msg[2]
             if time.monotonic() > deadline + 0.5:
                 break
-        for key in results:
-            proc = self.procs.pop(key, None)
-            if proc is not None:
-                proc.join(timeout=30)
-            self.dead_since.pop(key, None)
+        for job in list(self.procs):
+            self.waiting[job] -= set(results)
+            if not self.waiting[job]:  # every run of the job reported: the process is ending
+                self.procs.pop(job).join(timeout=30)
+                self.waiting.pop(job)
+                self.dead_since.pop(job, None)
         now = time.monotonic()
-        for key, proc in list(self.procs.items()):
+        for job, proc in list(self.procs.items()):
             if proc.exitcode is None:
                 continue
-            # Its last message may still be in the pipe; give it a moment before calling the run lost.
-            first = self.dead_since.setdefault(key, now)
+            # Its last messages may still be in the pipe; give them a moment before calling the runs lost.
+            first = self.dead_since.setdefault(job, now)
             if now - first > 2.0:
                 code = proc.exitcode
                 why = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
-                results[key] = {"status": "failed", "error": f"worker process died without a result ({why})"}
-                del self.procs[key]
-                self.dead_since.pop(key, None)
+                for key in self.waiting.pop(job):
+                    results[key] = {"status": "failed", "error": f"worker process died without a result ({why})"}
+                del self.procs[job]
+                self.dead_since.pop(job, None)
         return progress, results
 
     def in_flight(self) -> int:
@@ -163,16 +170,16 @@ class LocalBackend:
 
 
 # ----- ray: one task per run ----------------------------------------------------------------------
-def _ray_run(cfg_dict: dict, meta: dict, key: str, board, ea: bool) -> dict:
-    last = [0.0]
+def _ray_run(cfg_dicts: list[dict], metas: list[dict], keys: list[str], board, ea: bool) -> dict[str, dict]:
+    last: dict[str, float] = {}
 
-    def report(step: int, success: float | None) -> None:
+    def report(key: str, step: int, success: float | None) -> None:
         now = time.monotonic()
-        if step == 0 or now - last[0] >= 1.0:
-            last[0] = now
+        if step == 0 or now - last.get(key, 0.0) >= 1.0:
+            last[key] = now
             board.update.remote(key, int(step), success)
 
-    return execute_run(cfg_dict, meta, report, ea)
+    return execute_job(cfg_dicts, metas, keys, report, ea)
 
 
 class _ProgressBoard:
@@ -188,18 +195,24 @@ class _ProgressBoard:
         return dict(self.state)
 
 
+def require_ray() -> Any:
+    """The `ray` module, or a one-line CuprlError saying how to install it (checked before a sweep writes
+    anything)."""
+    try:
+        import ray
+    except ImportError:
+        raise CuprlError('the ray backend needs Ray: pip install "cuprl[experiments]"') from None
+    return ray
+
+
 class RayBackend:
-    """Each run a Ray task (1 CPU, `gpus_per_run` GPUs) on the cluster at `address`, or a local instance."""
+    """Each job a Ray task (1 CPU, `gpus_per_run` GPUs) on the cluster at `address`, or a local instance."""
 
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int | None = None, gpus_per_run: float = 0.0,
                  ea: bool = True):
-        try:
-            import ray
-        except ImportError:
-            raise CuprlError('the ray backend needs Ray: pip install "cuprl[experiments]"') from None
-        self.ray = ray
+        self.ray = ray = require_ray()
         self.owns_ray = not ray.is_initialized()
         if self.owns_ray:
             try:
@@ -217,9 +230,10 @@ class RayBackend:
         self.refs: dict[Any, str] = {}
         self.ea = ea
 
-    def submit(self, spec: RunSpec) -> None:
-        ref = self.fn.remote(to_dict(spec.config), spec.meta(), spec.key, self.board, self.ea)
-        self.refs[ref] = spec.key
+    def submit(self, job: list[RunSpec]) -> None:
+        ref = self.fn.remote([to_dict(s.config) for s in job], [s.meta() for s in job], [s.key for s in job],
+                             self.board, self.ea)
+        self.refs[ref] = [s.key for s in job]
 
     def poll(self, timeout: float) -> tuple[Progress, Results]:
         ray = self.ray
@@ -227,12 +241,13 @@ class RayBackend:
         if self.refs:
             ready, _ = ray.wait(list(self.refs), num_returns=len(self.refs), timeout=timeout)
             for ref in ready:
-                key = self.refs.pop(ref)
+                keys = self.refs.pop(ref)
                 try:
-                    results[key] = ray.get(ref)
+                    results.update(ray.get(ref))
                 except Exception as e:  # a crashed worker or node: RayTaskError, WorkerCrashedError, ...
-                    results[key] = {"status": "failed", "error": f"ray task failed ({type(e).__name__}: "
-                                    f"{str(e).strip().splitlines()[-1] if str(e).strip() else ''})"}
+                    error = (f"ray task failed ({type(e).__name__}: "
+                             f"{str(e).strip().splitlines()[-1] if str(e).strip() else ''})")
+                    results.update({key: {"status": "failed", "error": error} for key in keys})
         else:
             time.sleep(timeout)
         try:

@@ -34,22 +34,23 @@ class SweepEvents(Protocol):
     def polled(self, summary: SweepSummary) -> None: ...
 
 
-def schedule(summary: SweepSummary, specs: dict[str, RunSpec], todo: Iterable[str], backend: Backend,
+def schedule(summary: SweepSummary, specs: dict[str, RunSpec], todo: Iterable[str | list[str]], backend: Backend,
              events: SweepEvents) -> None:
-    """Train the runs `todo` on `backend` until every one is done or failed, keeping `summary` and its file
-    up to date. Re-raises KeyboardInterrupt (also for SIGTERM) after recording the interruption."""
-    queue: deque[str] = deque(todo)
+    """Train the jobs `todo` (a run key, or the keys of runs trained together: `pack_jobs`) on `backend`
+    until every run is done or failed, keeping `summary` and its file up to date. Re-raises
+    KeyboardInterrupt (also for SIGTERM) after recording the interruption."""
+    queue: deque[list[str]] = deque([job] if isinstance(job, str) else list(job) for job in todo)
     last_write = time.monotonic()
     previous_term = _term_as_interrupt()
     try:
         while queue or backend.in_flight():
             in_flight, submitted = backend.in_flight(), False
             while queue and in_flight < backend.capacity:
-                key = queue.popleft()
-                backend.submit(specs[key])
+                job = queue.popleft()
+                backend.submit([specs[key] for key in job])
                 in_flight, submitted = in_flight + 1, True
-                # a Ray task may wait for resources: it is running once it reports a step
-                summary.runs[key].update(status="queued" if backend.name == "ray" else "running", started=now())
+                for key in job:  # a Ray task may wait for resources: it is running once it reports a step
+                    summary.runs[key].update(status="queued" if backend.name == "ray" else "running", started=now())
             if submitted:
                 summary.write()
             progress, results = backend.poll(POLL_S)
@@ -97,3 +98,30 @@ def _term_as_interrupt():
         raise KeyboardInterrupt
 
     return signal.signal(signal.SIGTERM, stop)
+
+
+def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int) -> list[list[str]]:
+    """The runs `todo` as jobs: runs whose configs differ only in seed (and run directory), of a method
+    with a stacked learner, and whose checkpoints are at the same step, train together in one process
+    (cuprl.training.group); every other run is a job of its own. A set of such runs is cut into jobs of at
+    most ceil(runs / workers), so that every core gets work. Jobs keep the order of their first run."""
+    import dataclasses
+    import json
+    import math
+
+    from cuprl.config import to_dict
+    from cuprl.training.group import GROUPED_ALGOS
+    from cuprl.training.rundir import latest_checkpoint
+
+    todo = list(todo)
+    chunk = max(1, math.ceil(len(todo) / max(1, workers)))
+    sets: dict[str, list[str]] = {}
+    for key in todo:
+        cfg = specs[key].config
+        if cfg.algo not in GROUPED_ALGOS:
+            sets[key] = [key]
+            continue
+        ckpt = latest_checkpoint(specs[key].run_dir) if specs[key].run_dir.is_dir() else None
+        shared = json.dumps(to_dict(dataclasses.replace(cfg, seed=0, run_dir=None)), sort_keys=True)
+        sets.setdefault(f"{shared}|{ckpt.name if ckpt else ''}", []).append(key)
+    return [keys[i:i + chunk] for keys in sets.values() for i in range(0, len(keys), chunk)]

@@ -49,7 +49,7 @@ def config_conflict(spec: RunSpec) -> str | None:
     The same rule as `Trainer` applies on resume; checking it here as well keeps a finished run
     made with other settings (say another preset) from being silently taken as this one.
     """
-    from cuprl.training.loop import RESUMABLE_CHANGES
+    from cuprl.training.rundir import RESUMABLE_CHANGES, config_differences
 
     path = spec.run_dir / "config.json"
     if not path.exists():
@@ -58,9 +58,8 @@ def config_conflict(spec: RunSpec) -> str | None:
         saved = json.loads(path.read_text())["config"]
     except (json.JSONDecodeError, KeyError) as e:
         return f"{path} is unreadable ({type(e).__name__})"
-    current = to_dict(spec.config)
-    diff = sorted(k for k in current
-                  if k not in RESUMABLE_CHANGES and json.dumps(current[k]) != json.dumps(saved.get(k)))
+    # field by field (dotted names), as a resume compares: `auto` precisions resolve to the saved values
+    diff = [k for k, _, _ in config_differences(to_dict(spec.config), saved) if k not in RESUMABLE_CHANGES]
     return f"{spec.run_dir} holds a run with other settings ({', '.join(diff)})" if diff else None
 
 

@@ -25,6 +25,7 @@ import torch
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.learners.sac import SACLearner
 from cuprl.policies.networks import LOG_SQRT_2PI, sample_tanh_gaussian, tanh_log_det
+from cuprl.precision import auto_precision
 from cuprl.sources.base import SourcePolicy
 
 TARGET = "target"
@@ -41,6 +42,7 @@ def candidate_scores(
     reduce: str = "max",
     log_prob: str = "tanh",
     generator: torch.Generator | None = None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. (7) ("approximatepi"), the quantity under the argmax: for every state and candidate c,
 
@@ -53,8 +55,12 @@ def candidate_scores(
     "gaussian" is the authors' code: the pre-tanh Gaussian density without the tanh log-det term,
     except for the target's (last column's) first sample, which their code scores exactly.
     obs (B, D); means, log_stds (B, C, A) pre-tanh. Returns (B, C). One batched critic call.
+    Leading dims before B (stacked runs: obs (R, B, D), means (R, B, C, A), alpha (R, 1, 1)) ride along:
+    `q_fn` then gets (k, R, B, C, .) and returns (heads, k, R, B, C). `noise`: the standard-normal draws
+    (k, *means.shape), else drawn from `generator`.
     """
-    eps = torch.randn((num_samples, *means.shape), device=means.device, dtype=means.dtype, generator=generator)
+    eps = noise if noise is not None else torch.randn(
+        (num_samples, *means.shape), device=means.device, dtype=means.dtype, generator=generator)
     u = means + log_stds.exp() * eps  # (k, B, C, A)
     lp = (-0.5 * eps.pow(2) - log_stds - LOG_SQRT_2PI).sum(-1)  # (k, B, C) pre-tanh Gaussian log-density
     if log_prob == "tanh":
@@ -63,7 +69,7 @@ def candidate_scores(
         lp[0, :, -1] = lp[0, :, -1] - tanh_log_det(u[0, :, -1]).sum(-1)
     else:
         raise ValueError(f"log_prob must be 'tanh' or 'gaussian', got {log_prob!r}")
-    obs_rep = obs[None, :, None, :].expand(*u.shape[:-1], obs.shape[-1])
+    obs_rep = obs.unsqueeze(-2).unsqueeze(0).expand(*u.shape[:-1], obs.shape[-1])  # (k, ..., B, C, D)
     q_heads = q_fn(obs_rep, torch.tanh(u)).float()  # (heads, k, B, C)
     q = {"max": q_heads.max(0).values, "min": q_heads.min(0).values, "mean": q_heads.mean(0)}[reduce]
     return (q - alpha * lp.float()).mean(0)
@@ -133,6 +139,10 @@ class CUPLearner(SACLearner):
         self.cup, self.sources = cup_cfg, list(sources)
         self.candidate_names = [s.name for s in self.sources] + [TARGET]
         self.env_step = 0
+        self.score_precision = cup_cfg.score_precision  # `auto` in a learner built directly: cuprl.precision
+        if self.score_precision == "auto":
+            rows = cup_cfg.num_samples * sac_cfg.batch_size * len(self.candidate_names)
+            self.score_precision, _ = auto_precision("score", self.device, obs_dim + act_dim, sac_cfg.hidden, rows)
 
     # Source outputs enter the buffer with each transition (paper appendix), queried in one batch.
     def extra_fields(self) -> dict[str, tuple[int, ...]]:
@@ -159,7 +169,7 @@ class CUPLearner(SACLearner):
         """Score all candidates, pick the guidance per state, and weight it (Eqs. 7 and 12)."""
         means = torch.cat([source_mean, target_mean.detach().unsqueeze(1)], dim=1)
         log_stds = torch.cat([source_log_std, target_log_std.detach().unsqueeze(1)], dim=1)
-        dtype = torch.bfloat16 if self.cup.score_precision == "bf16" else torch.float32
+        dtype = torch.bfloat16 if self.score_precision == "bf16" else torch.float32
         with torch.no_grad():
             scores = candidate_scores(
                 partial(self.critic_target.evaluate, dtype=dtype), obs, means, log_stds, self.alpha,

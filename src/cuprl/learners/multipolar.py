@@ -241,8 +241,8 @@ def load_multipolar_policy(
         raise CuprlError(f"{card_path}: the policy was trained with sources {names}, got {[s.name for s in sources]}")
     actor = MultipolarActor(
         obs_dim, act_dim, list(sources), tuple(int(h) for h in card["hidden"]), str(card.get("aggregation", "action")),
-        float(card.get("action_clip", 0.999)), float(card.get("log_std_min", -20.0)),
-        float(card.get("log_std_max", 2.0)),
+        float(card.get("action_clip", 0.999)), float(card["log_std_min"]),
+        float(card["log_std_max"]),
     )
     expected = actor.state_dict()
     if set(tensors) != set(expected) or any(t.shape != expected[k].shape for k, t in tensors.items()):

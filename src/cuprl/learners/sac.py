@@ -20,6 +20,7 @@ from torch import nn
 
 from cuprl.config import SACConfig, TrainConfig
 from cuprl.policies.networks import QEnsemble, TanhGaussianActor, actor_policy
+from cuprl.precision import auto_precision
 
 if TYPE_CHECKING:
     import numpy as np
@@ -38,25 +39,29 @@ def soft_bellman_target(
 ) -> torch.Tensor:
     """y = r + gamma * (1 - terminated) * (min_i Qbar_i(s', a') - alpha * log pi(a'|s')),  a' ~ pi(.|s').
 
-    `next_q` is (heads, B); the min over heads is SAC's clipped double-Q target.
+    `next_q` is ([runs,] heads, B); the min over heads is SAC's clipped double-Q target. With a leading
+    run axis (stacked runs, cuprl.learners.grouped) every other input has it too, alpha as (runs, 1).
     """
-    soft_v = next_q.min(dim=0).values - alpha * next_log_prob
+    soft_v = next_q.min(dim=-2).values - alpha * next_log_prob
     return reward + gamma * (1.0 - terminated) * soft_v
 
 
 def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L_critic of Eq. (3): squared Bellman error, averaged over the batch, summed over the Q heads."""
-    return (q - target.unsqueeze(0)).pow(2).mean(dim=1).sum()
+    """L_critic of Eq. (3): squared Bellman error, averaged over the batch, summed over the Q heads.
+    q ([runs,] heads, B), target ([runs,] B): one loss per run (a scalar without the run axis)."""
+    return (q - target.unsqueeze(-2)).pow(2).mean(dim=-1).sum(dim=-1)
 
 
 def sac_actor_loss(log_prob: torch.Tensor, q: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """L_actor of Eq. (3): E_s E_{a~pi}[alpha * log pi(a|s) - Q(s, a)], with Q the min over heads."""
-    return (alpha * log_prob - q.min(dim=0).values).mean()
+    """L_actor of Eq. (3): E_s E_{a~pi}[alpha * log pi(a|s) - Q(s, a)], with Q the min over heads
+    (q ([runs,] heads, B); one loss per run)."""
+    return (alpha * log_prob - q.min(dim=-2).values).mean(dim=-1)
 
 
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    """L_entropy of Eq. (3): E[-alpha * log pi(a|s) - alpha * H_target], gradient to alpha only."""
-    return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+    """L_entropy of Eq. (3): E[-alpha * log pi(a|s) - alpha * H_target], gradient to alpha only
+    (log_prob ([runs,] B), log_alpha () or (runs, 1); one loss per run)."""
+    return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean(dim=-1)
 
 
 # ----- learner ----------------------------------------------------------------------------------
@@ -81,6 +86,10 @@ class SACLearner:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, foreach=True)
+        # `auto` (a learner built directly; the trainer resolves it first and records it): cuprl.precision
+        self.precision = cfg.precision
+        if self.precision == "auto":
+            self.precision, _ = auto_precision("update", self.device, obs_dim + act_dim, cfg.hidden, cfg.batch_size)
         self.num_updates = 0
         self.env_step = 0  # env transitions so far; the trainer sets it (schedules such as CUP's kl_start read it)
 
@@ -89,7 +98,7 @@ class SACLearner:
         return self.log_alpha.detach().exp()
 
     def autocast(self):
-        if self.cfg.precision == "bf16":
+        if self.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 

@@ -16,7 +16,9 @@ from cuprl.errors import CuprlError
 CARD_FORMAT = "cuprl-policy"
 CARD_VERSION = 1
 MAX_CARD_BYTES = 1 << 20
-REQUIRED_CARD_KEYS = ("format", "format_version", "kind", "observation_dim", "action_dim", "hidden", "sha256")
+REQUIRED_CARD_KEYS = ("format", "format_version", "kind", "observation_dim", "action_dim", "hidden",
+                      "log_std_min", "log_std_max", "sha256")
+"""every card cuprl writes has these (policies.export.save_policy); the other metadata keys are optional"""
 
 
 def policy_paths(path: str | Path) -> tuple[Path, Path]:
@@ -24,6 +26,9 @@ def policy_paths(path: str | Path) -> tuple[Path, Path]:
 
     A path with no suffix is a directory (a run directory, or where to export one)."""
     p = Path(path)
+    if p.is_dir() and p.suffix in (".safetensors", ".json") and not (p / "policy.json").exists():
+        raise CuprlError(f"{p} is a folder, not a policy file; pass the policy's .safetensors file, its .json card, "
+                         "or a folder holding policy.safetensors + policy.json")
     if p.is_dir() or p.suffix not in (".safetensors", ".json"):
         return p / "policy.safetensors", p / "policy.json"
     if p.suffix == ".json":
@@ -46,7 +51,8 @@ def read_card(path: str | Path) -> dict[str, Any]:
         raise CuprlError(f"{card_path} is not a cuprl policy card (expected \"format\": \"{CARD_FORMAT}\")")
     missing = [k for k in REQUIRED_CARD_KEYS if k not in card]
     if missing:
-        raise CuprlError(f"policy card {card_path} lacks {', '.join(missing)}")
+        raise CuprlError(f"policy card {card_path} lacks {', '.join(missing)} (every cuprl policy card has "
+                         f"{', '.join(REQUIRED_CARD_KEYS)})")
     check_card(card, card_path)
     return card
 
@@ -75,8 +81,8 @@ def check_card(card: dict[str, Any], card_path: Path) -> None:
     if mlp_params(card["observation_dim"], tuple(hidden), 2 * card["action_dim"]) > MAX_NETWORK_PARAMS:
         raise bad("hidden", f"widths giving at most {MAX_NETWORK_PARAMS:,} parameters")
     bounds = {}
-    for field, default in (("log_std_min", -20.0), ("log_std_max", 2.0)):
-        v = card.get(field, default)
+    for field in ("log_std_min", "log_std_max"):
+        v = card[field]
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
             raise bad(field, "a finite number")
         bounds[field] = v

@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from cuprl.errors import CuprlError
 from cuprl.policies.card import (  # noqa: F401  (the card half lives in card.py; its names stay importable here)
@@ -43,9 +43,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; results and policies are meant to be shared
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename is None:  # a failed write or fsync (a full disk) names no file
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
         raise
 
 
@@ -69,11 +71,7 @@ def save_policy(path: str | Path, actor: TanhGaussianActor, card: dict[str, Any]
     """Export `actor` as weights + card at `path` (a directory or a `.safetensors` file name)."""
     weights_path, card_path = policy_paths(path)
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in actor.state_dict().items()}
-    weights_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = weights_path.with_name(f".{weights_path.name}.tmp")
-    save_file(tensors, str(tmp))
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, weights_path)
+    atomic_write_bytes(weights_path, save(tensors))  # fsynced, and a failed write names the file
     full_card = {
         "format": CARD_FORMAT,
         "format_version": CARD_VERSION,
@@ -101,9 +99,24 @@ def read_verified_tensors(weights_path: Path, card: dict[str, Any]) -> dict[str,
             f"policy weights {weights_path} do not match their card's sha256 (truncated, corrupt or modified file)"
         )
     try:
-        return load_file(str(weights_path))
+        tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError) as e:
         raise CuprlError(f"policy weights {weights_path} cannot be read as safetensors ({e})") from None
+    return as_float32(tensors, weights_path)
+
+
+def as_float32(tensors: dict[str, torch.Tensor], weights_path: Path) -> dict[str, torch.Tensor]:
+    """The weights as float32, the dtype every cuprl network computes in: float16, bfloat16 and float64
+    tensors are cast (float64 beyond float32's range becomes inf and is refused by the finiteness
+    check); integer, boolean and complex tensors are refused, naming the file, tensor and dtype."""
+    out = {}
+    for name, t in tensors.items():
+        if not t.is_floating_point():
+            dtype = str(t.dtype).removeprefix("torch.")
+            raise CuprlError(f"policy weights {weights_path}: tensor {name} has dtype {dtype}; policy weights must "
+                             "be floating point (float32; float16, bfloat16 and float64 are cast to float32)")
+        out[name] = t.to(torch.float32)
+    return out
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[TanhGaussianActor, dict[str, Any]]:
@@ -124,8 +137,8 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[T
         int(card["observation_dim"]),
         int(card["action_dim"]),
         tuple(int(h) for h in card["hidden"]),
-        float(card.get("log_std_min", -20.0)),
-        float(card.get("log_std_max", 2.0)),
+        float(card["log_std_min"]),  # required (read_card): no silent default for a policy's spread
+        float(card["log_std_max"]),
     )
     expected = actor.state_dict()
     if set(tensors) != set(expected):
@@ -137,7 +150,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[T
                 f"card implies {tuple(expected[name].shape)}"
             )
         if not torch.isfinite(t).all():
-            raise CuprlError(f"policy weights {weights_path}: tensor {name} has non-finite values")
+            raise CuprlError(f"policy weights {weights_path}: tensor {name} has non-finite values (as float32)")
     actor.load_state_dict(tensors)
     actor.eval()
     return actor.to(device), card

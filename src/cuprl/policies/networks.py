@@ -41,10 +41,13 @@ def tanh_log_det(u: torch.Tensor) -> torch.Tensor:
 
 
 def sample_tanh_gaussian(
-    mean: torch.Tensor, log_std: torch.Tensor, generator: torch.Generator | None = None
+    mean: torch.Tensor, log_std: torch.Tensor, generator: torch.Generator | None = None,
+    noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reparameterised sample a = tanh(mean + std * eps) and its log-probability."""
-    eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+    """Reparameterised sample a = tanh(mean + std * eps) and its log-probability; eps = `noise` when given
+    (stacked runs draw each run's noise from its own generator), else drawn from `generator`."""
+    eps = noise if noise is not None else torch.randn(mean.shape, generator=generator, device=mean.device,
+                                                      dtype=mean.dtype)
     u = mean + log_std.exp() * eps
     return torch.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
 

@@ -14,7 +14,8 @@ How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clon
 
 1. States: `episodes` fresh-goal 500-step episodes on the task with the clone acting (tanh(mean)),
    episode i with Gaussian action noise `noise[i % len(noise)]`, so states off its path are seen.
-   Env seeds derive_seed(seed, 3, i): no zoo training (tag 1) or evaluation (tag 2) env uses them.
+   Env seeds derive_seed(seed, SAC_STATES_TAG = 3, i): no zoo training (tag 1) or evaluation (tag 2)
+   env uses them (the tags: cuprl.sources.rollouts).
 2. Mean: target pre-tanh mean L * tanh(mean_clone / L), a soft limit (L = 2: tanh(2) = 0.964, so a
    saturated action stays near the bound). The new actor, a plain `TanhGaussianActor` of the clone's
    architecture, starts from the clone's weights (the clone's first layer holds its folded
@@ -26,14 +27,15 @@ How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clon
    equals `target_log_pi` (+|A| by default), on the decreasing branch of log pi(c).
 4. Optional DAgger rounds (`dagger_rounds`, 0 by default; used where the clone's means saturate most):
    the SAC-like policy acts with sampled actions for `episodes` fresh-goal episodes (env seeds
-   derive_seed(seed, 4, round, i), disjoint from the evaluation's), its states are labelled with the
-   clone's soft-limited mean, added to the fit set, and steps 2-3 repeat from the current weights. Why:
-   off the clone's path the fitted mean extrapolates past L (peg-insert-side: |18.8| on its own
-   rollouts after one fit, benchmarks/results/zoo_sac_rejected/); fitting there bounds it.
+   derive_seed(seed, SAC_DAGGER_TAG = 4, round, i), disjoint from the evaluation's), its states are
+   labelled with the clone's soft-limited mean, added to the fit set, and steps 2-3 repeat from the
+   current weights. Why: off the clone's path the fitted mean extrapolates past L (peg-insert-side:
+   |18.8| on its own rollouts after one fit, benchmarks/results/zoo_sac_rejected/); fitting there
+   bounds it.
 5. Measured and recorded in the card: mean log pi on the fit states and on the new policy's own
    stochastic evaluation states, max |pre-tanh mean|, the clone's mean log pi on the same states,
-   and success over the zoo's 50 fresh-goal evaluation episodes (`zoo_build.evaluate_actor`, the same
-   env seeds) with the deterministic action tanh(mean) and with sampled actions.
+   and success over the zoo's 50 fresh-goal evaluation episodes (`cuprl.sources.rollouts.evaluate_actor`,
+   the same env seeds) with the deterministic action tanh(mean) and with sampled actions.
 """
 
 from __future__ import annotations
@@ -51,11 +53,18 @@ from cuprl.envs.factory import make_env
 from cuprl.envs.pool import derive_seed
 from cuprl.policies.export import load_policy, policy_paths, read_card, save_policy, sha256_file
 from cuprl.policies.networks import TanhGaussianActor, tanh_gaussian_log_prob
-from cuprl.zoo_build import _EVAL_TAG, EPISODE_STEPS, _NullExpert, _rollout, _versions, evaluate_actor
+from cuprl.sources.rollouts import (
+    EPISODE_STEPS,
+    EVAL_TAG,
+    SAC_DAGGER_TAG,
+    SAC_STATES_TAG,
+    NullExpert,
+    build_versions,
+    evaluate_actor,
+    labelled_rollouts,
+)
 
 MADE_BY = "SAC-like reshaping of the zoo's DAgger clone: soft-limited mean, constant std fitted to a target log pi"
-_STATES_TAG = 3  # derive_seed tag of the state-collection envs (zoo_build.py uses 1 and 2)
-_DAGGER_TAG = 4  # derive_seed tag of the DAgger rounds' envs
 
 
 def soft_limit(mean: torch.Tensor, limit: float) -> torch.Tensor:
@@ -67,14 +76,14 @@ def collect_states(
     actor: TanhGaussianActor, task: str, seed: int, episodes: int, noise: Sequence[float], num_envs: int = 10
 ) -> np.ndarray:
     """States of `episodes` fresh-goal 500-step episodes of `actor`'s tanh(mean) plus action noise."""
-    envs = [make_env(task, derive_seed(seed, _STATES_TAG, i)) for i in range(min(num_envs, episodes))]
+    envs = [make_env(task, derive_seed(seed, SAC_STATES_TAG, i)) for i in range(min(num_envs, episodes))]
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
         return actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=True).numpy().astype(np.float64)
 
-    rng = np.random.default_rng(derive_seed(seed, _STATES_TAG))
-    r = _rollout(envs, _NullExpert(actor.act_dim), policy, episodes, lambda e: noise[e % len(noise)], rng, None)
+    rng = np.random.default_rng(derive_seed(seed, SAC_STATES_TAG))
+    r = labelled_rollouts(envs, NullExpert(actor.act_dim), policy, episodes, lambda e: noise[e % len(noise)], rng, None)
     for env in envs:
         env.close()
     return r.obs
@@ -153,9 +162,9 @@ def set_constant_log_std(actor: TanhGaussianActor, log_std: float) -> None:
 
 def evaluate_stochastic(
     actor: TanhGaussianActor, task: str, seed: int, episodes: int = 50, num_envs: int = 10,
-    env_tags: Sequence[int] = (_EVAL_TAG,), generator_seed: int | None = None,
+    env_tags: Sequence[int] = (EVAL_TAG,), generator_seed: int | None = None,
 ) -> tuple[dict[str, float], np.ndarray]:
-    """`zoo_build.evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states.
+    """`evaluate_actor`'s episodes (same env seeds) acting with sampled actions; also the states.
 
     Other `env_tags` give other episodes (env seeds derive_seed(seed, *env_tags, i)); the actions'
     torch generator is seeded with `generator_seed` (default `seed`).
@@ -168,7 +177,8 @@ def evaluate_stochastic(
         out = actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=False, generator=gen)
         return out.numpy().astype(np.float64)
 
-    r = _rollout(envs, _NullExpert(actor.act_dim), policy, episodes, lambda _: 0.0, np.random.default_rng(0), None)
+    rng = np.random.default_rng(0)
+    r = labelled_rollouts(envs, NullExpert(actor.act_dim), policy, episodes, lambda _: 0.0, rng, None)
     for env in envs:
         env.close()
     ev = {"episodes": episodes, "success_rate": float(np.mean(r.successes)), "mean_return": float(np.mean(r.returns))}
@@ -228,14 +238,14 @@ def make_sac_like_policy(
         log_std, _ = calibrate_log_std(mean, target_log_pi)
     set_constant_log_std(actor, log_std)
     for r in range(dagger_rounds):
-        _, new_np = evaluate_stochastic(actor, task, seed, episodes, num_envs, env_tags=(_DAGGER_TAG, r),
-                                         generator_seed=derive_seed(seed, _DAGGER_TAG, r))
+        _, new_np = evaluate_stochastic(actor, task, seed, episodes, num_envs, env_tags=(SAC_DAGGER_TAG, r),
+                                         generator_seed=derive_seed(seed, SAC_DAGGER_TAG, r))
         new_obs = torch.from_numpy(new_np)
         with torch.no_grad():
             new_target = soft_limit(clone(new_obs)[0], limit)
             before = float(actor(new_obs)[0].abs().max())
         obs, target = torch.cat([obs, new_obs]), torch.cat([target, new_target])
-        rmse = fit_mean(actor, obs, target, epochs, lr, derive_seed(seed, _DAGGER_TAG, r))
+        rmse = fit_mean(actor, obs, target, epochs, lr, derive_seed(seed, SAC_DAGGER_TAG, r))
         with torch.no_grad():
             mean = actor(obs)[0]
         log_std = fixed_log_std if fixed_log_std is not None else calibrate_log_std(mean, target_log_pi)[0]
@@ -266,7 +276,7 @@ def make_sac_like_policy(
         f"mean log pi on own stochastic rollouts {lp_own:.2f}"
     )
     n_eval_envs = min(num_envs, eval_episodes)
-    seeds = f"derive_seed({seed}, {_EVAL_TAG}, i) for i < {n_eval_envs} (the zoo's evaluation episodes)"
+    seeds = f"derive_seed({seed}, {EVAL_TAG}, i) for i < {n_eval_envs} (the zoo's evaluation episodes)"
     card = {
         "name": f"zoo-sac:{task}",
         "task": task,
@@ -300,7 +310,7 @@ def make_sac_like_policy(
             "seed": seed,
             "episodes": episodes,
             "noise": list(noise),
-            "state_env_seeds": f"derive_seed({seed}, {_STATES_TAG}, i) for i < {min(num_envs, episodes)}",
+            "state_env_seeds": f"derive_seed({seed}, {SAC_STATES_TAG}, i) for i < {min(num_envs, episodes)}",
             "epochs": epochs,
             "lr": lr,
             "init": "the clone's weights",
@@ -308,7 +318,7 @@ def make_sac_like_policy(
             "mean_rmse": rmse,
             "mean_abs_action_change": act_err,
             **({"dagger_rounds": dagger_rounds,
-                "dagger_env_seeds": f"derive_seed({seed}, {_DAGGER_TAG}, round, i) for i < "
+                "dagger_env_seeds": f"derive_seed({seed}, {SAC_DAGGER_TAG}, round, i) for i < "
                                     f"{min(num_envs, episodes)}; sampled actions; labels L * tanh(clone mean / L)"}
                if dagger_rounds else {}),
         },
@@ -319,7 +329,7 @@ def make_sac_like_policy(
             "episode_steps": EPISODE_STEPS,
             "success": "info['success'] true at any step",
         },
-        "versions": _versions(),
+        "versions": build_versions(),
         "build_seconds": round(time.perf_counter() - start, 1),
     }
     weights_path = Path(out_path)

@@ -7,9 +7,64 @@ they are saved and restored with the rest (the authors' buffer checkpoint loses 
 
 from __future__ import annotations
 
+import math
+import os
+
 import torch
 
+from cuprl.errors import CuprlError
+
 CORE_FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+GIB = 2**30
+CHECKPOINT_COPIES = 2
+"""while a checkpoint is written the buffer's rows exist twice more: copied out, then serialised"""
+
+
+def buffer_bytes(capacity: int, obs_dim: int, act_dim: int,
+                 extra_fields: dict[str, tuple[int, ...]] | None = None) -> int:
+    """Bytes of a buffer's float32 tensors: obs, next_obs, action, reward, terminated and the extra fields."""
+    per_row = 2 * obs_dim + act_dim + 2 + sum(math.prod(s) for s in (extra_fields or {}).values())
+    return int(capacity) * per_row * 4
+
+
+def available_memory_bytes(device: str | torch.device) -> int | None:
+    """Memory a new allocation on `device` may take now: the free memory of a CUDA device, else the host's
+    MemAvailable (/proc/meminfo; elsewhere the free physical pages). None where unknown (e.g. mps)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return int(torch.cuda.mem_get_info(dev)[0])
+    if dev.type != "cpu":
+        return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_buffer_memory(capacity: int, obs_dim: int, act_dim: int, extra_fields: dict[str, tuple[int, ...]] | None,
+                        device: str | torch.device) -> None:
+    """Refuse, in one line with the GiB needed and available, a buffer that memory cannot hold together
+    with a checkpoint's copies of it (checked before anything is allocated)."""
+    rows = buffer_bytes(capacity, obs_dim, act_dim, extra_fields)
+    on_gpu = torch.device(device).type == "cuda"
+    copies = 1 if on_gpu else CHECKPOINT_COPIES  # on a GPU only the copy is made there; it is serialised on the host
+    needed = rows * (1 + copies)
+    available = available_memory_bytes(device)
+    if available is not None and needed > available:
+        raise CuprlError(
+            f"--buffer-size {capacity}: the replay buffer needs about {needed / GIB:.1f} GiB of "
+            f"{'GPU memory' if on_gpu else 'memory'} ({rows / GIB:.1f} GiB of transitions, "
+            f"{rows // max(int(capacity), 1)} bytes each, plus {copies} "
+            f"cop{'y' if copies == 1 else 'ies'} while a checkpoint is written), but {available / GIB:.1f} GiB "
+            "are available; use a smaller --buffer-size"
+        )
 
 
 class ReplayBuffer:
@@ -22,6 +77,7 @@ class ReplayBuffer:
         device: str | torch.device = "cpu",
         seed: int = 0,
     ):
+        check_buffer_memory(capacity, obs_dim, act_dim, extra_fields, device)
         self.capacity, self.device = int(capacity), torch.device(device)
         shapes: dict[str, tuple[int, ...]] = {
             "obs": (obs_dim,),
@@ -63,6 +119,26 @@ class ReplayBuffer:
         n = min(int(n), self.size)
         idx = (torch.arange(-n, 0, device=self.device) + self.pos) % self.capacity
         return self.data[field][idx]
+
+    def first_non_finite(self, fields: tuple[str, ...]) -> tuple[int, str, int, float] | None:
+        """The oldest stored row holding a non-finite value in one of `fields` (in that order within a
+        row): (age, field, column, value), age = the rows added after it; None when all are finite."""
+        best: tuple[int, str, int, float] | None = None
+        if self.size == 0:
+            return None
+        for field in fields:
+            rows = self.data[field][: self.size].reshape(self.size, -1)
+            bad_rows = (~torch.isfinite(rows)).any(dim=1).nonzero().flatten()
+            if not len(bad_rows):
+                continue
+            order = (bad_rows - self.pos) % self.capacity if self.size == self.capacity else bad_rows  # oldest 0
+            i = int(order.argmin())
+            age = self.size - 1 - int(order[i])
+            if best is None or age > best[0]:
+                row = rows[int(bad_rows[i])]
+                col = int((~torch.isfinite(row)).nonzero()[0])
+                best = (age, field, col, float(row[col]))
+        return best
 
     def state_dict(self) -> dict:
         """The filled rows as stored (ring order kept, so sampling continues identically after load)."""

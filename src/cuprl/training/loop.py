@@ -9,6 +9,7 @@ learner's hooks (`cuprl.learners.contract.OffPolicyLearner`). `train(cfg)` runs 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,7 @@ from cuprl.training.rundir import (  # noqa: F401  (the run-directory rules, imp
     check_resume_steps,
     config_differences,
     default_run_dir,
+    hold_run_dir,
     prepare_run_dir,
     resume_record,
 )
@@ -45,7 +47,11 @@ ACTION_TAG, BUFFER_TAG = 3, 4
 class Trainer(RunSkeleton):
     """One off-policy run. `Trainer(cfg).run()` trains, or resumes when cfg.resume is set."""
 
-    non_finite_hint = "(try a lower learning rate or --sac.precision fp32; a resume may lower learning rates)"
+    @property
+    def non_finite_hint(self) -> str:  # type: ignore[override]
+        """bf16 is a suspect only in a run whose networks compute in it (cfg holds the resolved precision)."""
+        bf16 = " or --sac.precision fp32" if self.cfg.sac.precision == "bf16" else ""
+        return f"(try a lower learning rate{bf16}; a resume may lower learning rates)"
 
     def make_learner(self, spec: EnvSpec):
         return make_learner(self.cfg, spec.observation_dim, spec.action_dim, self.sources)
@@ -61,6 +67,22 @@ class Trainer(RunSkeleton):
 
     def recent_observations(self) -> torch.Tensor:
         return torch.cat([super().recent_observations(), self.buffer.newest("obs", 1000).to(self.device)])
+
+    def non_finite_env_data(self) -> str | None:
+        """The oldest non-finite observation or reward in the replay buffer (with the env step that
+        returned it), else the envs' current observations'; None when a non-finite action came first
+        (then the policy or a source is the cause, and the env only passed it on)."""
+        found = self.buffer.first_non_finite(("action", "obs", "next_obs", "reward"))
+        if found is None:
+            return super().non_finite_env_data()
+        if found[1] == "action":
+            return None
+        age, field, col, value = found  # age: rows added after it; each collect adds num_envs rows
+        n = self.cfg.num_envs
+        step = self.step - (age // n) * n - (n if field == "obs" else 0)  # obs: returned one step earlier
+        what = f"a non-finite reward ({value})" if field == "reward" else \
+            f"a non-finite observation (obs[{col}] = {value})"
+        return f"{what} at step {step}" if step > 0 else f"{what} at its reset"
 
     # ----- checkpoint -------------------------------------------------------------------------------
     def extra_state(self) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -86,17 +108,24 @@ class Trainer(RunSkeleton):
 
     def collect(self) -> None:
         """One step of every env copy; the transitions (and the learner's fields) go into the buffer."""
-        cfg, n, learner = self.cfg, self.cfg.num_envs, self.learner
+        cfg, learner = self.cfg, self.learner
         learner.env_step = self.step
         obs_t = torch.as_tensor(self.obs, dtype=torch.float32, device=self.device)
         extras = learner.source_outputs(obs_t) if learner.uses_sources else {}
         policy_acted = self.step >= cfg.random_steps
-        if policy_acted:
-            action = learner.behaviour_action(obs_t, extras, self.action_rng).cpu().numpy()
-        else:
-            action = self.action_rng.uniform(-1.0, 1.0, (n, self.pool.spec.action_dim)).astype(np.float32)
+        action = learner.behaviour_action(obs_t, extras, self.action_rng).cpu().numpy() if policy_acted \
+            else self.random_action()
+        self.step_envs(obs_t, action, extras, policy_acted)
+
+    def random_action(self) -> np.ndarray:
+        """The warm-up's uniform-random actions of every env copy, from the run's action generator."""
+        return self.action_rng.uniform(-1.0, 1.0, (self.cfg.num_envs, self.pool.spec.action_dim)).astype(np.float32)
+
+    def step_envs(self, obs_t: torch.Tensor, action: np.ndarray, extras: dict[str, torch.Tensor],
+                  policy_acted: bool) -> None:
+        """Step the env copies with `action`, store the transitions with `extras` (and `observe_step`'s)."""
         next_obs, reward, terminated, truncated, obs, finished = self.pool.step(action)
-        extras.update(learner.observe_step(
+        extras.update(self.learner.observe_step(
             obs_t,
             torch.as_tensor(action, device=self.device),
             torch.as_tensor(next_obs, device=self.device),
@@ -106,23 +135,31 @@ class Trainer(RunSkeleton):
         ))
         self.buffer.add(obs=self.obs, action=action, reward=reward, next_obs=next_obs, terminated=terminated, **extras)
         self.obs = obs
-        self.step += n
+        self.step += self.cfg.num_envs
         for ep in finished:
             self.recent_episodes.append({"return": ep.ret, "success": ep.success, "length": ep.length})
 
-    def train(self) -> None:
+    def updates_due(self) -> int:
+        """Gradient steps this iteration: none before the random phase ends (or the buffer holds a batch),
+        then updates_per_iteration, plus the catch-up burst at the run's first update."""
         cfg = self.cfg
-        self.learner.env_step = self.step
         if self.step < cfg.random_steps or len(self.buffer) < cfg.sac.batch_size:
-            return
-        for _ in range(cfg.updates_per_iteration):
-            info = self.learner.update(self.buffer.sample(cfg.sac.batch_size))
-            for k, v in info.items():  # sums and per-key counts: some keys come only from some updates
-                self.accum[k] = self.accum[k] + v if k in self.accum else v.clone()
-                self.accum_counts[k] = self.accum_counts.get(k, 0) + 1
-            self.accum_count += 1
+            return 0
+        return cfg.updates_per_iteration + (cfg.catch_up_updates if self.learner.num_updates == 0 else 0)
+
+    def train(self) -> None:
+        self.learner.env_step = self.step
+        for _ in range(self.updates_due()):
+            self.accumulate(self.learner.update(self.buffer.sample(self.cfg.sac.batch_size)))
             if self.learner.num_updates % 1000 == 0:
                 self.check_accumulated()
+
+    def accumulate(self, info: dict[str, torch.Tensor]) -> None:
+        """Add one update's logged values to the interval's sums (some keys come only from some updates)."""
+        for k, v in info.items():
+            self.accum[k] = self.accum[k] + v if k in self.accum else v.clone()
+            self.accum_counts[k] = self.accum_counts.get(k, 0) + 1
+        self.accum_count += 1
 
     def check_accumulated(self) -> None:
         bad = [k for k, v in self.accum.items() if k.startswith("loss/") and not torch.isfinite(v).all()]
@@ -139,7 +176,15 @@ def train(
     cfg: TrainConfig,
     sources: list[SourcePolicy] | None = None,
     on_progress: Callable[[int, dict[str, float]], None] | None = None,
+    on_start: Callable[[RunSkeleton], None] | None = None,
 ) -> dict[str, Any]:
     """Library entry point: train (or resume) one run with the trainer cuprl.registry names for
-    cfg.algo, and return its final evaluation."""
-    return method(cfg.algo).trainer_class()(cfg, sources).run(on_progress)
+    cfg.algo, and return its final evaluation. The run directory is locked for the whole run (another
+    process training it is refused, naming its pid). `on_start(trainer)` is called once every start-up
+    check has passed, just before training (`cuprl train` prints its warnings there)."""
+    validate_config(cfg, sources_given=bool(sources))  # before the run directory is made
+    with hold_run_dir(Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)):
+        trainer = method(cfg.algo).trainer_class()(cfg, sources)
+        if on_start is not None:
+            on_start(trainer)
+        return trainer.run(on_progress)

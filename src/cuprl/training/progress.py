@@ -21,16 +21,21 @@ def success_text(success: float, sep: str) -> str:
     return "" if math.isnan(success) else f"success {success:.2f}{sep}"
 
 class Progress:
-    def __init__(self, cfg: TrainConfig, run_dir: Path, start: int = 0):
+    def __init__(self, cfg: TrainConfig, run_dir: Path, start: int = 0, show_bar: bool = True, tag: str = ""):
         self.cfg, self.run_dir, self.start = cfg, run_dir, start
         self.console = Console(stderr=True, soft_wrap=True)  # a log line is one line, however long
         self.enabled = cfg.progress
+        self.show_bar = show_bar  # runs trained in one process (cuprl.training.group): one bar, every run's lines
+        self.tag = tag  # before each evaluation line ("s3 " in a group)
         self._bar: RichProgress | None = None
         self._last = start
         self._learning_start: tuple[int, float] | None = None  # (step, time) when updates began
 
     def __enter__(self) -> Progress:
-        if self.enabled:
+        if self.enabled and not self.show_bar:
+            self.console.print(f"training {self.cfg.algo} on {self.cfg.task} (seed {self.cfg.seed}) "
+                               f"for {self.cfg.steps} steps -> {self.run_dir}", highlight=False)
+        elif self.enabled:
             self._bar = RichProgress(
                 TextColumn(f"[bold]{self.cfg.algo}[/] {self.cfg.task} s{self.cfg.seed}"),
                 BarColumn(),
@@ -82,7 +87,7 @@ class Progress:
             extra = f" | EA {row['cup/ea']:.3g} weight {row['cup/weight']:.3g}{kl} | {sel}"
         shown = success_text(row["eval/success_rate"], "  ")
         self.console.print(
-            f"step {int(row['step']):>8}  {shown}return {row['eval/return']:8.1f}  "
+            f"{self.tag}step {int(row['step']):>8}  {shown}return {row['eval/return']:8.1f}  "
             f"{row['steps_per_s']:.0f} steps/s{extra}", highlight=False)
 
     def __exit__(self, *exc) -> None:

@@ -6,6 +6,7 @@
       tb/                TensorBoard event files
       checkpoints/       step_XXXXXXXXXX.pt + .sha256, written atomically; the two newest are kept
       policy.safetensors + policy.json   the exported final policy and its card
+      .lock              flock-ed by the process training the run (its pid inside): one process per run
 
 Every rule about a run directory lives here: its default name, the checks before a run writes to it
 (`prepare_run_dir`: no overwrite without --resume, which settings a resume may change), the resume
@@ -14,15 +15,17 @@ record in config.json, metrics.csv and checkpoints. Both trainers use it (cuprl.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
 import json
 import math
+import os
 import platform
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -51,6 +54,11 @@ def package_versions() -> dict[str, str]:
 
 
 def write_config(run_dir: Path, config: dict, extra: dict[str, Any]) -> None:
+    """config.json, under the run directory's lock (taken here if this process does not hold it yet: a
+    new run's folder exists from its first write on)."""
+    if not holds_run_dir_lock(run_dir):
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        acquire_run_dir_lock(run_dir)
     atomic_write_json(
         run_dir / "config.json",
         {"config": config, "command": sys.argv, "versions": package_versions(), **extra},
@@ -75,6 +83,7 @@ class MetricsCSV:
         self.path = Path(path)
         self.rows: list[dict[str, Any]] = []
         if self.path.exists():
+            read_metrics_file(self.path)  # a cell that is not a number: one line naming it, before any rewrite
             with self.path.open() as f:
                 self.rows = list(csv.DictReader(f))
 
@@ -99,11 +108,31 @@ class MetricsCSV:
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    """metrics.csv's rows as numbers (an empty cell is NaN); a one-line CuprlError naming the file, row
+    and column of a cell that is not a number."""
     path = Path(run_dir) / "metrics.csv"
-    if not path.exists():
-        return []
-    with path.open() as f:
-        return [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
+    return read_metrics_file(path) if path.exists() else []
+
+
+def read_metrics_file(path: Path) -> list[dict[str, float]]:
+    """`read_metrics` of the CSV file `path`."""
+    out = []
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        for n, r in enumerate(reader, start=1):
+            row = {}
+            for k, v in r.items():
+                if k is None or v is None:  # more cells than the header has names, or fewer
+                    raise CuprlError(f"{path}: row {n} (line {reader.line_num}) has "
+                                     f"{'more' if k is None else 'fewer'} cells than the header's "
+                                     f"{len(reader.fieldnames or [])} columns; expected one number per column")
+                try:
+                    row[k] = float(v) if v != "" else float("nan")
+                except ValueError:
+                    raise CuprlError(f"{path}: row {n} (line {reader.line_num}), column {k!r} holds {v!r}, "
+                                     "not a number; every metrics.csv cell is a number or empty") from None
+            out.append(row)
+    return out
 
 
 # ----- checkpoints --------------------------------------------------------------------------------
@@ -147,16 +176,21 @@ def save_checkpoint(run_dir: Path, step: int, state: dict) -> Path:
 
 def load_checkpoint(path: Path) -> dict:
     """Verify its SHA-256, then load with weights_only=True (no arbitrary unpickling); one-line error
-    if it is damaged. A checkpoint from before checksums (no step_N.sha256) is loaded unverified."""
+    if it is damaged. A checkpoint without its step_N.sha256 cannot be verified and is refused like a
+    damaged one (save_checkpoint writes the checksum first, so only a deleted one is missing)."""
     path = Path(path)
     digest_file = checksum_path(path)
-    if digest_file.exists():
-        expected = digest_file.read_text().strip()
-        if sha256_file(path) != expected:
-            raise CuprlError(
-                f"checkpoint {path} does not match its SHA-256 in {digest_file.name} (corrupt or truncated); "
-                "it was left in place"
-            )
+    if not digest_file.is_file():
+        raise CuprlError(
+            f"checkpoint {path} has no checksum ({digest_file.name} is missing), so it cannot be verified; "
+            "it was left in place"
+        )
+    expected = digest_file.read_text().strip()
+    if sha256_file(path) != expected:
+        raise CuprlError(
+            f"checkpoint {path} does not match its SHA-256 in {digest_file.name} (corrupt or truncated); "
+            "it was left in place"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated/corrupt zip archives
@@ -191,6 +225,139 @@ def _warn(message: str) -> None:
     print(f"cuprl: warning: {message}", file=sys.stderr, flush=True)
 
 
+# ----- one process per run directory --------------------------------------------------------------
+LOCK_FILE = ".lock"
+"""RUN_DIR/.lock: flock-ed by the process training the run (its pid written inside). The kernel drops a
+flock when its holder ends in any way (SIGKILL included), so a lock never outlives its process."""
+_HELD: dict[str, list[Any]] = {}
+"""this process's holds: run directory (real path) -> [the lock file's descriptor or None, number of holds]"""
+
+
+def _in_use(d: Path, fd: int) -> CuprlError:
+    try:
+        pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    except OSError:
+        pid = ""
+    holder = f"pid {pid}" if pid.isdigit() else "pid unknown"
+    return CuprlError(
+        f"run directory {d} is in use by another process ({holder}) that is training it; wait for that run to "
+        "end or stop it (then --resume continues it), or choose another --run-dir"
+    )
+
+
+def flock_run_dir(d: Path) -> int | None:
+    """An exclusive flock on D/.lock with this process's pid written in it, as a descriptor: closing it
+    releases the lock. None where there is no flock (Windows, some network filesystems): the run goes on
+    unlocked. A one-line CuprlError naming the holder's pid when another open lock file holds it (another
+    process, or another `flock_run_dir` of this one)."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    fd = os.open(Path(d) / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        error = _in_use(d, fd)
+        os.close(fd)
+        raise error from None
+    except OSError:
+        os.close(fd)
+        return None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def check_run_dir_free(d: Path) -> None:
+    """Refuse, naming the holder's pid, when another process holds D's lock. Takes no lock and writes
+    nothing (a refused run leaves the folder as it was)."""
+    lock = Path(d) / LOCK_FILE
+    if os.path.realpath(d) in _HELD or not lock.is_file():
+        return
+    try:
+        import fcntl
+
+        fd = os.open(lock, os.O_RDONLY | os.O_CLOEXEC)
+    except (ImportError, OSError):
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # conflicts with a holder's exclusive lock only
+    except BlockingIOError:
+        raise _in_use(d, fd) from None
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def holds_run_dir_lock(d: Path) -> bool:
+    return os.path.realpath(d) in _HELD
+
+
+def acquire_run_dir_lock(d: Path) -> None:
+    """Hold D's lock (D must exist); re-entrant within this process. Each call needs a release."""
+    key = os.path.realpath(d)
+    if key in _HELD:
+        _HELD[key][1] += 1
+    else:
+        _HELD[key] = [flock_run_dir(Path(d)), 1]
+
+
+def release_run_dir_lock(d: Path) -> None:
+    """Undo one `acquire_run_dir_lock`; the last one lets go of the lock (the file stays)."""
+    key = os.path.realpath(d)
+    held = _HELD.get(key)
+    if held is None:
+        return
+    held[1] -= 1
+    if held[1] <= 0:
+        del _HELD[key]
+        if held[0] is not None:
+            os.close(held[0])
+
+
+@contextlib.contextmanager
+def hold_run_dir(d: Path, take_now: bool | None = None) -> Iterator[None]:
+    """Hold D's lock for the block (the library `train` and `cuprl train` run inside one), making D first
+    if needed; every hold taken inside is let go at the end. A block that raises leaves no folder behind
+    that it made and nothing but the lock file went into.
+
+    The lock is taken at once when D is made here (or `take_now`); for a D that exists, the block only
+    starts if no other process holds it, and the trainer takes it once its checks pass
+    (`prepare_run_dir`), so that a refused run leaves D exactly as it was, .lock included."""
+    d = Path(d)
+    _check_writable(d)
+    made = []
+    probe = d
+    while not probe.exists():
+        made.append(probe)
+        probe = probe.parent
+    d.mkdir(parents=True, exist_ok=True)
+    key = os.path.realpath(d)
+    level = _HELD[key][1] if key in _HELD else 0
+    ok = False
+    try:
+        if made or take_now:
+            acquire_run_dir_lock(d)
+        else:
+            check_run_dir_free(d)
+        yield
+        ok = True
+    finally:
+        mine = key in _HELD and _HELD[key][1] > level
+        if not ok and mine and made and os.listdir(d) == [LOCK_FILE]:
+            (d / LOCK_FILE).unlink(missing_ok=True)
+        while key in _HELD and _HELD[key][1] > level:
+            release_run_dir_lock(d)
+        if not ok:
+            for folder in made:  # D first, then the parents made for it
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+
+
 # ----- preparing a run directory, resuming ------------------------------------------------------
 # Fields that may change when a run is resumed (applied, and recorded in config.json under "resumes");
 # any other difference is refused. Dotted names are fields of a section. Everything here changes how
@@ -200,6 +367,9 @@ def _warn(message: str) -> None:
 RESUMABLE_CHANGES = {
     "steps", "resume", "progress", "device", "torch_threads", "run_dir",
     "eval_every", "eval_episodes", "checkpoint_every",
+    # compute precision: `auto` (the default) resolves to the saved value on resume (cuprl.precision); an
+    # explicit other value is a recorded change, for moving a run to a machine where bf16 is slow or fast
+    "sac.precision", "cup.score_precision",
     *sorted(resumable_lr_fields()),
 }
 _TMP_NAMES = ("config.json", "metrics.csv", "policy.json", "policy.safetensors")
@@ -273,15 +443,20 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
     with changed settings (naming each; RESUMABLE_CHANGES may change), or to resume a run whose
     checkpoints are gone but whose results are there. Returns the saved config when resuming.
     Creates nothing (the trainer's first write makes `d`), so a run refused later leaves no folder.
+    Refuses a folder another process is training (its lock, `hold_run_dir`); once every check passed,
+    takes the lock of an existing `d` for this process (released when the run ends).
     `slack`: env steps a checkpoint may lag its due step (the trainer's collection unit; default
     cfg.num_envs)."""
     _check_writable(d)
+    check_run_dir_free(d)  # another process training it: say so, whatever else is wrong
     has_run = (d / "config.json").exists() or latest_checkpoint(d) is not None
     if has_run and not cfg.resume:
         raise CuprlError(
             f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
         )
     if not (cfg.resume and has_run):
+        if d.is_dir():
+            acquire_run_dir_lock(d)  # a new run's folder that does not exist yet is locked at its first write
         return None
     saved = read_config(d)["config"]
     diff = [(k, a, b) for k, a, b in config_differences(to_dict(cfg), saved) if k not in RESUMABLE_CHANGES]
@@ -290,10 +465,12 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
         raise CuprlError(
             f"cannot resume {d}: {shown} differ from the saved run; a resumed run may change only "
             "--steps, --eval-every, --eval-episodes, --checkpoint-every, learning rates, --device, "
-            "--torch-threads and --progress (start a new run with another --run-dir to change the rest)"
+            "--torch-threads, --progress, --sac.precision and --cup.score-precision (start a new run with another "
+            "--run-dir to change the rest)"
         )
     if latest_checkpoint(d) is None:
         _refuse_resume_without_checkpoint(cfg, d, saved, cfg.num_envs if slack is None else slack)
+    acquire_run_dir_lock(d)  # held until the run ends (RunSkeleton.run), before anything is changed
     _remove_stale_temp_files(d)
     return saved
 

@@ -10,6 +10,7 @@ calls them at fixed points): `setup` (its own buffers and generators), `fresh_st
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -27,6 +28,7 @@ from cuprl.envs.factory import EnvSpec, validate_task
 from cuprl.envs.pool import EnvPool, derive_seed
 from cuprl.errors import CuprlError
 from cuprl.policies.export import save_policy
+from cuprl.precision import resolve_precision
 from cuprl.registry import method
 from cuprl.sources.base import SourcePolicy, check_source_outputs, source_output_problem
 from cuprl.training.evaluate import Evaluator
@@ -91,6 +93,15 @@ def check_state_finite(state: Any, path: str = "") -> list[str]:
     return []
 
 
+def first_non_finite(rows: np.ndarray) -> tuple[int, int, float] | None:
+    """(row, column, value) of the first non-finite entry of a 2-D array, in row order, or None."""
+    bad = ~np.isfinite(rows)
+    if not bad.any():
+        return None
+    row, col = (int(i) for i in np.argwhere(bad)[0])
+    return row, col, float(rows[row, col])
+
+
 def eval_row(step: int, result: Any, elapsed: float, interval_steps: int, interval_time: float,
              recent_episodes: list[dict]) -> dict[str, float]:
     """The metrics row every trainer logs at an evaluation: its results, wall time, throughput over
@@ -141,6 +152,11 @@ class RunSkeleton:
             cfg.task, [derive_seed(cfg.seed, ENV_TAG, i) for i in range(cfg.num_envs)], fixed_goals=cfg.fixed_goals
         )
         spec = self.pool.spec
+        # `auto` precisions become fp32 or bf16 here, by this machine's capability and a timing (cuprl.precision);
+        # config.json records the resolved values and how they were chosen
+        self.cfg, self.precision_record = resolve_precision(
+            cfg, spec.observation_dim, spec.action_dim, self._saved_config)
+        cfg = self.cfg
         if sources is None and self.method.uses_sources:
             from cuprl.sources.specs import load_sources
 
@@ -175,6 +191,7 @@ class RunSkeleton:
             "sources": [s.name for s in self.sources],
             "resumed_from_step": self.step,
             "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
+            "precision": self.precision_record,
         })
 
     # ----- callbacks a trainer fills in ---------------------------------------------------------------
@@ -267,14 +284,32 @@ class RunSkeleton:
         return save_checkpoint(self.run_dir, self.step, state)
 
     def stop_non_finite(self, bad: list[str]) -> None:
+        """Stop with one line naming the cause: a non-finite observation or reward from the environment,
+        else a source's non-finite outputs, else the learning rates (and bf16, in a bf16 run)."""
         ckpt = latest_checkpoint(self.run_dir)
         kept = f"the checkpoint {ckpt.name} is kept" if ckpt else "no checkpoint was written yet"
         shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+        from_env = self.non_finite_env_data()
+        if from_env:  # then neither the learning rate nor the precision is the cause
+            raise CuprlError(f"non-finite {shown} near step {self.step}: the environment returned {from_env}; "
+                             f"training stopped, {kept} (a task's observations and rewards must be finite numbers)")
         hint = self.non_finite_hint
         culprit = self.non_finite_source()
         if culprit:  # then the learning rate is not the cause: say which source's outputs were
             hint = f"(source {culprit}; a source must return finite (mean, log_std))"
         raise CuprlError(f"non-finite {shown} near step {self.step}; training stopped, {kept} {hint}")
+
+    def non_finite_env_data(self) -> str | None:
+        """The first non-finite observation or reward the environment returned, with its step (e.g.
+        "a non-finite observation (obs[3] = nan) at step 121"), or None. Here the envs' current
+        observations; a trainer that stores transitions searches them (oldest first) too."""
+        if self.obs is None:
+            return None
+        problem = first_non_finite(np.asarray(self.obs, dtype=np.float64).reshape(len(self.obs), -1))
+        if problem is None:
+            return None
+        _, col, value = problem
+        return f"a non-finite observation (obs[{col}] = {value}) at step {self.step}"
 
     def recent_observations(self) -> torch.Tensor:
         """Observations to re-run the sources on when the losses go non-finite: the envs' current ones
@@ -328,51 +363,72 @@ class RunSkeleton:
         """Train to cfg.steps. `on_progress(step, last_eval)` is called every 100 transitions or so and
         after each evaluation. Wall time (time_s) counts everything, train time (steps_per_s) collection
         and updates only."""
+        with self.running(on_progress):
+            while self.step < self.cfg.steps:
+                self.iteration(self.tick)
+                self.end_iteration()
+        return self.finish()
+
+    # The loop's pieces, also driven by cuprl.training.group (several runs of one process in lockstep).
+    @contextlib.contextmanager
+    def running(self, on_progress: Callable[[int, dict[str, float]], None] | None = None, show_bar: bool = True,
+                tag: str = ""):
+        """Around the loop: the progress display and the time accounting; at the end, the last
+        evaluation and checkpoint if the loop did not just make them."""
         from cuprl.training.progress import Progress
 
-        cfg = self.cfg
-        mark = {"step": self.step, "train_time": self.train_time, "t": time.perf_counter()}
-
-        def account(train: bool = True) -> None:
-            now = time.perf_counter()
-            if train:
-                self.train_time += now - mark["t"]
-            self.elapsed += now - mark["t"]
-            mark["t"] = now
-
-        def evaluate_now() -> None:
-            row = self.evaluate_and_log(self.step - int(mark["step"]), self.train_time - mark["train_time"])
-            progress.log_row(row)
-            if on_progress is not None:
-                on_progress(self.step, self.last_eval)
-            mark["step"], mark["train_time"] = self.step, self.train_time
-            while self.next_eval <= self.step:
-                self.next_eval += cfg.eval_every
-            account(train=False)
-
-        def tick() -> None:  # after every env step of all copies
-            account()
-            progress.update(self.step, self.last_eval.get("success_rate"))
-            if on_progress is not None and self.step % 100 < cfg.num_envs:
-                on_progress(self.step, self.last_eval)
-            if self.step >= self.next_eval or (self.evaluate_at_budget and self.step >= cfg.steps):
-                evaluate_now()
-
-        with Progress(cfg, self.run_dir, start=self.step) as progress:
-            while self.step < cfg.steps:
-                self.iteration(tick)
-                account()
-                if self.step >= self.next_checkpoint or self.step >= cfg.steps:
-                    self.save()
-                    account(train=False)
-                    while self.next_checkpoint <= self.step:
-                        self.next_checkpoint += self.checkpoint_every
+        self._on_progress = on_progress
+        self._mark = {"step": self.step, "train_time": self.train_time, "t": time.perf_counter()}
+        with Progress(self.cfg, self.run_dir, start=self.step, show_bar=show_bar, tag=tag) as self._progress:
+            yield self
             if not self.last_eval or self.last_eval.get("step") != self.step:
-                evaluate_now()
+                self.evaluate_now()
                 self.save()
+
+    def account(self, train: bool = True) -> None:
+        now = time.perf_counter()
+        if train:
+            self.train_time += now - self._mark["t"]
+        self.elapsed += now - self._mark["t"]
+        self._mark["t"] = now
+
+    def evaluate_now(self) -> None:
+        mark = self._mark
+        row = self.evaluate_and_log(self.step - int(mark["step"]), self.train_time - mark["train_time"])
+        self._progress.log_row(row)
+        if self._on_progress is not None:
+            self._on_progress(self.step, self.last_eval)
+        mark["step"], mark["train_time"] = self.step, self.train_time
+        while self.next_eval <= self.step:
+            self.next_eval += self.cfg.eval_every
+        self.account(train=False)
+
+    def tick(self) -> None:
+        """After every env step of all copies: time, progress, and the evaluation when one is due."""
+        self.account()
+        self._progress.update(self.step, self.last_eval.get("success_rate"))
+        if self._on_progress is not None and self.step % 100 < self.cfg.num_envs:
+            self._on_progress(self.step, self.last_eval)
+        if self.step >= self.next_eval or (self.evaluate_at_budget and self.step >= self.cfg.steps):
+            self.evaluate_now()
+
+    def end_iteration(self) -> None:
+        """After each iteration: the checkpoint when one is due."""
+        self.account()
+        if self.step >= self.next_checkpoint or self.step >= self.cfg.steps:
+            self.save()
+            self.account(train=False)
+            while self.next_checkpoint <= self.step:
+                self.next_checkpoint += self.checkpoint_every
+
+    def finish(self) -> dict[str, Any]:
+        """After the loop: export the policy, close envs and logs; the final evaluation."""
         self.export_policy()
         self.pool.close()
         if self.evaluator is not None:
             self.evaluator.close()
         self.tb.close()
+        from cuprl.training.rundir import release_run_dir_lock
+
+        release_run_dir_lock(self.run_dir)  # taken when the run directory was prepared (or first written)
         return {"run_dir": str(self.run_dir), "step": self.step, **self.last_eval}

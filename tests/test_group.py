@@ -1,0 +1,188 @@
+"""Seeds trained side by side in one process (cuprl.training.group, cuprl.learners.grouped).
+
+- A run trained in a group equals the same seed trained alone (the group of one), bit for bit.
+- Resuming works across group sizes: a group's run directory resumed alone, and back.
+- The stacked update is SAC's (and CUP's) update: against the one-run learners on copied weights and the
+  same noise (an independent implementation of the same equations).
+- A non-finite loss in one run stops the group naming the seed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from cuprl.cli.train_cmd import split_seeds
+from cuprl.config import CUPConfig, SACConfig, TrainConfig
+from cuprl.errors import CuprlError
+from cuprl.learners.cup import CUPLearner
+from cuprl.learners.grouped import GroupCUP, GroupSAC, load_into_single
+from cuprl.learners.sac import SACLearner
+from cuprl.sources.base import RandomSource
+from cuprl.training.group import GroupTrainer, check_group, group_configs, train_group
+from cuprl.training.loop import train
+
+TIMING = ("time_s", "steps_per_s")
+
+
+def _cfg(root, algo="cup", **kw) -> TrainConfig:
+    base = TrainConfig(task="cuprl/PointGoal-v0", algo=algo, sources=("random:1", "random:2") if algo == "cup" else (),
+                       steps=600, random_steps=200, eval_every=200, eval_episodes=2, progress=False,
+                       buffer_size=2000, num_envs=2, run_dir=str(root),
+                       sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"),
+                       cup=CUPConfig(kl_start=300, score_precision="fp32", preview_every=10))
+    return dataclasses.replace(base, **kw)
+
+
+def _rows(run_dir) -> list[dict[str, str]]:
+    with open(f"{run_dir}/metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+def _bytes(path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+@pytest.fixture(scope="module")
+def group_of_three(tmp_path_factory):
+    root = tmp_path_factory.mktemp("g3")
+    cfgs = group_configs(_cfg(root), [0, 1, 2], str(root))
+    train_group(cfgs)
+    return root
+
+
+@pytest.mark.parametrize("algo", ["sac", "cup"])
+def test_a_run_in_a_group_equals_the_seed_alone(group_of_three, tmp_path, algo):
+    if algo == "cup":
+        grouped = group_of_three
+    else:
+        grouped = tmp_path / "g"
+        train_group(group_configs(_cfg(grouped, algo), [0, 1, 2], str(grouped)))
+    alone = tmp_path / "alone"
+    train(_cfg(alone, algo, seed=1))
+    assert _rows(grouped / "s1") == _rows(alone)  # every logged value, every evaluation
+    assert _bytes(grouped / "s1" / "policy.safetensors") == _bytes(alone / "policy.safetensors")
+    assert _rows(grouped / "s0") != _rows(grouped / "s1")  # the runs do differ (their own seeds)
+
+
+def test_resume_across_group_sizes(group_of_three, tmp_path):
+    # a group's run directory, resumed alone, continues as the group would have
+    short = tmp_path / "short"
+    train_group(group_configs(_cfg(short, steps=400), [0, 1, 2], str(short)))
+    train(_cfg(short / "s1", seed=1, steps=600, resume=True))
+    assert _rows(short / "s1") == _rows(group_of_three / "s1")
+    # and runs trained alone resume together as a group
+    alone = tmp_path / "alone"
+    for s in (0, 2):
+        train(_cfg(alone / f"s{s}", seed=s, steps=400))
+    train_group([_cfg(alone / f"s{s}", seed=s, steps=600, resume=True) for s in (0, 2)])
+    assert _rows(alone / "s2") == _rows(group_of_three / "s2")
+
+
+def test_a_non_finite_loss_names_the_seed_and_keeps_every_checkpoint(tmp_path):
+    cfgs = group_configs(_cfg(tmp_path, algo="sac", steps=600), [4, 5], str(tmp_path))
+    trainer = GroupTrainer(cfgs)
+    original = trainer.learner.update
+
+    def poisoned(batch):
+        info = original(batch)
+        if trainer.members[0].step >= 400:
+            info["loss/critic"] = info["loss/critic"].clone()
+            info["loss/critic"][1] = float("nan")  # seed 5 only
+        return info
+
+    trainer.learner.update = poisoned
+    with pytest.raises(CuprlError, match=r"^seed 5: non-finite loss/critic") as e:
+        trainer.run()
+    assert "\n" not in str(e.value)
+    for s in (4, 5):
+        assert sorted(p.name for p in (tmp_path / f"s{s}" / "checkpoints").glob("step_*.pt"))
+
+
+def _copy_into_stacked(single: SACLearner, group: GroupSAC) -> None:
+    """The one-run learner's weights into run 0 of the stacked one (nn.Linear stores weight transposed)."""
+    linears = [m for m in single.actor.net if isinstance(m, torch.nn.Linear)]
+    with torch.no_grad():
+        for lin, layer in zip(linears, group.actor.layers, strict=True):
+            layer.weight[0].copy_(lin.weight.T)
+            layer.bias[0, 0].copy_(lin.bias)
+        for name in ("critic", "critic_target"):
+            ens = [m for m in getattr(single, name).net if hasattr(m, "weight")]
+            for e, layer in zip(ens, getattr(group, name).layers, strict=True):
+                layer.weight[0].copy_(e.weight)
+                layer.bias[0].copy_(e.bias)
+        group.log_alpha[0].copy_(single.log_alpha)
+
+
+def _batch(obs_dim: int, act_dim: int, extra: dict | None = None, terminated_every: int = 3) -> dict:
+    g = torch.Generator().manual_seed(7)
+    b = 32
+    batch = {"obs": torch.randn(b, obs_dim, generator=g), "action": torch.rand(b, act_dim, generator=g) * 2 - 1,
+             "reward": torch.randn(b, generator=g), "next_obs": torch.randn(b, obs_dim, generator=g),
+             "terminated": (torch.arange(b) % terminated_every == 0).float()}
+    return {**batch, **(extra or {})}
+
+
+@pytest.mark.parametrize("algo", ["sac", "cup"])
+def test_the_stacked_update_is_the_one_run_update(algo):
+    """One update of run 0 of a stacked learner vs `SACLearner.update` / `CUPLearner.update` on the same
+    weights, batch and noise: the same losses and the same parameters after it (float tolerance: bmm and
+    addmm sum in different orders)."""
+    sac = SACConfig(hidden=(16, 16), batch_size=32, precision="fp32")
+    cup = CUPConfig(kl_start=0, score_precision="fp32", beta2=1.0)
+    sources = [RandomSource(5, 2, seed=1, hidden=(8,)), RandomSource(5, 2, seed=2, hidden=(8,))]
+    if algo == "sac":
+        single, group = SACLearner(5, 2, sac), GroupSAC([0], 5, 2, sac)
+        batch = _batch(5, 2)
+    else:
+        single, group = CUPLearner(5, 2, sac, cup, sources), GroupCUP([0], 5, 2, sac, cup, sources)
+        batch = _batch(5, 2)
+        batch.update(single.source_outputs(batch["obs"]))
+    _copy_into_stacked(single, group)
+    for _ in range(3):  # three updates: the optimiser moments and the target critics are wired too
+        torch.manual_seed(11)
+        group.generators[0].set_state(torch.get_rng_state())  # the stacked run draws the noise SAC draws
+        expected = single.update(batch)
+        got = group.update({k: v.unsqueeze(0) for k, v in batch.items()})
+        for k, v in expected.items():
+            assert torch.allclose(got[k][0], v, rtol=1e-5, atol=1e-6), k
+    converted = SACLearner(5, 2, sac) if algo == "sac" else CUPLearner(5, 2, sac, cup, sources)
+    load_into_single(converted, group.run_state(0))
+    for name in ("actor", "critic", "critic_target"):
+        for a, b in zip(getattr(single, name).parameters(), getattr(converted, name).parameters(), strict=True):
+            assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), name
+    assert torch.allclose(single.log_alpha, converted.log_alpha)
+
+
+def test_runs_do_not_leak_into_each_other():
+    """Gradient isolation: changing run 1's batch leaves run 0's update bit-identical."""
+    sac = SACConfig(hidden=(16,), batch_size=32, precision="fp32")
+    batch = {k: torch.stack([v, v]) for k, v in _batch(5, 2).items()}
+    other = {k: v.clone() for k, v in batch.items()}
+    other["reward"][1] += 100.0
+    results = []
+    for b in (batch, other):
+        group = GroupSAC([0, 1], 5, 2, sac)
+        group.update(b)
+        results.append([p.detach()[0].clone() for p in group.actor.parameters()]
+                       + [p.detach()[0].clone() for p in group.critic.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
+
+
+def test_bad_groups_and_seed_lists_are_refused(tmp_path):
+    cfg = _cfg(tmp_path)
+    with pytest.raises(CuprlError, match="differ only in --seed"):
+        check_group([cfg, dataclasses.replace(cfg, seed=1, steps=700, run_dir=str(tmp_path / "b"))])
+    with pytest.raises(CuprlError, match="distinct"):
+        check_group([cfg, dataclasses.replace(cfg, run_dir=str(tmp_path / "b"))])
+    with pytest.raises(CuprlError, match="one seed per process"):
+        check_group([dataclasses.replace(cfg, algo="multipolar")])
+    assert split_seeds(["--seeds", "0-2,5", "--steps", "9"]) == ([0, 1, 2, 5], ["--steps", "9"])
+    assert split_seeds(["--steps", "9"]) == (None, ["--steps", "9"])
+    for bad in (["--seeds", "a"], ["--seeds", "1,1"], ["--seeds"], ["--seeds", "0,1", "--seed", "3"]):
+        with pytest.raises(CuprlError, match="--seed"):
+            split_seeds(bad)
