@@ -1,9 +1,10 @@
 """GPU readiness: SAC's and CUP's update at the paper preset (3x400, batch 1280, 3 sources) in three modes,
 eager, torch.compile, and torch.compile(mode="reduce-overhead") (CUDA graphs), timed side by side,
-alternating modes round by round. Writes a JSON and a markdown table. Meant for a CUDA machine; on a
-CPU it runs too (eager vs inductor) as a smoke test, with --device cpu.
+alternating modes round by round; then the stacked learners (cuprl.learners.grouped) at S runs per
+process, S = --runs (default 1 to 64): run-updates per second, i.e. how many seeds one GPU can carry.
+Writes a JSON and a markdown table. Meant for a CUDA machine; on a CPU it runs too, with --device cpu.
 
-    python benchmarks/gpu_speed.py --device cuda --out benchmarks/results/gpu_speed
+    python benchmarks/gpu_speed.py --device cuda --out benchmarks/results/gpu_speed [--runs 1 2 4 8 16 32 64]
 
 Each timing is the update alone on a fixed replay batch (collection and evaluation excluded): the part a
 GPU changes. A mode that fails to compile is recorded with its error, not hidden.
@@ -21,6 +22,7 @@ import torch
 
 from cuprl.config import CUPConfig, SACConfig, preset
 from cuprl.learners.cup import CUPLearner
+from cuprl.learners.grouped import GroupCUP, GroupSAC
 from cuprl.learners.sac import SACLearner
 from cuprl.sources.base import RandomSource
 
@@ -44,6 +46,28 @@ def make(algo: str, device: str) -> tuple[object, dict[str, torch.Tensor]]:
     return learner, batch
 
 
+def stacked_rate(algo: str, device: str, runs: int, updates: int) -> float:
+    """Run-updates per second of the stacked learner with `runs` seeds (eager), on fixed batches."""
+    sac_cfg: SACConfig = preset("paper", algo).sac
+    seeds = list(range(runs))
+    if algo == "sac":
+        learner = GroupSAC(seeds, OBS, ACT, sac_cfg, device)
+    else:
+        sources = [RandomSource(OBS, ACT, seed=i) for i in range(SOURCES)]
+        learner = GroupCUP(seeds, OBS, ACT, sac_cfg, CUPConfig(kl_start=0), sources, device)
+    _, one = make("sac", device)
+    batch = {k: v.unsqueeze(0).expand(runs, *v.shape).contiguous() for k, v in one.items()}
+    batch.update(learner.source_outputs(batch["obs"]))
+    for _ in range(3):
+        learner.update(batch)
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        learner.update(batch)
+    sync(device)
+    return runs * updates / (time.perf_counter() - t0)
+
+
 def sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -55,6 +79,8 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results/gpu_speed")
     p.add_argument("--updates", type=int, default=200, help="timed updates per mode per round")
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--runs", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64],
+                   help="stacked runs per process to time (none: skip)")
     args = p.parse_args()
     modes = {"eager": None, "compile": "default", "compile+cudagraphs": "reduce-overhead"}
     if not args.device.startswith("cuda"):
@@ -92,11 +118,21 @@ def main() -> None:
                 row["error"] = errors[mode]
             rows.append(row)
             print(json.dumps(row), flush=True)
+    stacked = []
+    for algo in ("sac", "cup"):
+        for runs in args.runs:
+            try:
+                rate = stacked_rate(algo, args.device, runs, max(5, args.updates // 4))
+                stacked.append({"algo": algo, "runs": runs, "run_updates_per_s": rate})
+            except (RuntimeError, MemoryError) as e:  # out of memory at large S: recorded, larger S skipped
+                stacked.append({"algo": algo, "runs": runs, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+                break
+            print(json.dumps(stacked[-1]), flush=True)
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gpu_speed.json").write_text(json.dumps({"argv": sys.argv, "device_name": name, "torch": torch.__version__,
-                                                    "rows": rows}, indent=2) + "\n")
+                                                    "rows": rows, "stacked": stacked}, indent=2) + "\n")
     lines = [f"# Update speed at the paper preset on {name}", "", "| algo | mode | updates/s | vs eager | warm-up s |",
              "|---|---|---:|---:|---:|"]
     for r in rows:
@@ -105,6 +141,15 @@ def main() -> None:
         else:
             lines.append(f"| {r['algo']} | {r['mode']} | {r['updates_per_s']:.1f} | {r['speedup_vs_eager']:.2f}x | "
                          f"{r['warmup_s']:.1f} |")
+    lines += ["", "## Stacked runs per process (eager, paper preset)", "", "| algo | runs | run-updates/s | vs 1 run |",
+              "|---|---:|---:|---:|"]
+    base = {r["algo"]: r["run_updates_per_s"] for r in stacked if r.get("runs") == 1 and "error" not in r}
+    for r in stacked:
+        if "error" in r:
+            lines.append(f"| {r['algo']} | {r['runs']} | failed: {r['error']} | |")
+        else:
+            ratio = r["run_updates_per_s"] / base[r["algo"]] if r["algo"] in base else float("nan")
+            lines.append(f"| {r['algo']} | {r['runs']} | {r['run_updates_per_s']:.1f} | {ratio:.2f}x |")
     (out / "gpu_speed.md").write_text("\n".join(lines) + "\n")
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cuprl.analysis import rank_sources as rs
 from cuprl.analysis.rank_sources import DEFAULT_EPISODES, DEFAULT_SOURCES, DEFAULT_STEPS, cup_evidence, rank_sources
 from cuprl.training.rundir import read_config, read_metrics
 
@@ -101,11 +102,28 @@ def cpu_seconds() -> tuple[float, float]:
     return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
 
 
+def source_rows(rows: list[dict]) -> list[rs.SourceRow]:
+    return rs.assign_ranks([rs.SourceRow(**{k: v for k, v in r.items() if not k.startswith("rank_")}) for r in rows])
+
+
+def reassess(result: dict) -> dict:
+    """The warning and the recommendation recomputed from a saved report's rows with today's rules (they
+    are a function of the rows alone), so that a read-back report says what a new call would."""
+    rows = source_rows(result["rows"])
+    ta = result.get("target_alone")
+    target_alone = rs.AloneResult(ta["success_rate"], ta["mean_return"]) if ta else None
+    result["disagreement"] = rs.disagreement(rows)
+    result["recommendation"] = rs.recommend(rows, target_alone, result["disagreement"])
+    return result
+
+
 def rank_one(target: str, seed: int, runs_dir: Path, redo: bool) -> dict:
     out = OUT / target
     if (out / "ranking.json").exists() and not redo:
         print(f"== {target}: reading {out / 'ranking.json'} (pass --redo to recompute)", flush=True)
-        return json.loads((out / "ranking.json").read_text())
+        result = reassess(json.loads((out / "ranking.json").read_text()))
+        (out / "ranking.json").write_text(json.dumps(result, indent=2) + "\n")
+        return result
     print(f"== {target}: a default rank-sources call, seed {seed}", flush=True)
     load_before = os.getloadavg()
     (me0, kids0), t0 = cpu_seconds(), time.perf_counter()
@@ -140,22 +158,24 @@ def main() -> None:
         short_view = {n: (rows[n]["cup_select"], rows[n]["cup_ea"]) for n in names}
         long = long_run_view(target, names)
         long_view = {n: (long["select"][n], long["ea"][n]) for n in names}
+        long_rows = [rs.SourceRow(n, *alone[n], cup_select=long["select"][n], cup_ea=long["ea"][n]) for n in names]
         cup, sac = outcome(committed_runs(target, "cup")), outcome(committed_runs(target, "sac"))
-        top = {k: max(names, key=lambda n, v=v: v[n]) for k, v in
-               (("alone", alone), ("short", short_view), ("long", long_view))}
         ranked_alone = sorted(names, key=lambda n: alone[n], reverse=True)
+        fav_short, fav_long = rs.critic_favourite(source_rows(r["rows"])), rs.critic_favourite(long_rows)
+        top = {"alone": None if alone[ranked_alone[0]] == alone[ranked_alone[1]] else ranked_alone[0],
+               "short": fav_short.source if fav_short else None, "long": fav_long.source if fav_long else None}
         line = {
             "target": target,
             "alone": order(alone),
-            "alone_top_tied": alone[ranked_alone[0]] == alone[ranked_alone[1]],
             "short_cup": order(short_view),
             "short_cup_picks_a_source": any(rows[n]["cup_select"] > 0 for n in names),
+            "short_favourite": short(top["short"]) if top["short"] else "none clear",
             "long_cup_select": ", ".join(f"{short(n)} {long['select'][n]:.2f}" for n in names),
             "long_cup": order(long_view),
+            "long_favourite": short(top["long"]) if top["long"] else "none clear",
             "long_top_per_seed": " ".join(long["per_seed_top"]),
-            "agree_alone_vs_long_top": top["alone"] == top["long"],
-            "agree_short_vs_long_top": top["short"] == top["long"],
-            "agree_short_vs_long_order": order(short_view) == order(long_view),
+            "agree_alone_vs_long": top["alone"] == top["long"],
+            "agree_short_vs_long": top["short"] == top["long"],
             "warning": bool(r["disagreement"]),
             "recommendation": r["recommendation"],
             "cup_final_success": cup["final_success"], "sac_final_success": sac["final_success"],

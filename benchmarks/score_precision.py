@@ -44,6 +44,7 @@ def compare(run_dir: Path, states: int, repeats: int) -> dict:
                                 cup.score_log_prob, g)
 
     same_bf16, same_resample, ea_err_bf16, ea_err_resample, source_share = [], [], [], [], []
+    src_same_bf16, src_same_resample = [], []  # on the states where fp32 picks a source (the ones that matter)
     for r in range(repeats):
         ref, bf, other = score(torch.float32, 2 * r), score(torch.bfloat16, 2 * r), score(torch.float32, 2 * r + 1)
         (i_ref, ea_ref), (i_bf, ea_bf), (i_o, ea_o) = select_guidance(ref), select_guidance(bf), select_guidance(other)
@@ -51,7 +52,11 @@ def compare(run_dir: Path, states: int, repeats: int) -> dict:
         same_resample.append(float((i_ref == i_o).float().mean()))
         ea_err_bf16.append(float((ea_ref - ea_bf).abs().mean()))
         ea_err_resample.append(float((ea_ref - ea_o).abs().mean()))
-        source_share.append(float((i_ref != means.shape[1] - 1).float().mean()))
+        picks_source = i_ref != means.shape[1] - 1
+        source_share.append(float(picks_source.float().mean()))
+        if picks_source.any():
+            src_same_bf16.append(float((i_ref == i_bf)[picks_source].float().mean()))
+            src_same_resample.append(float((i_ref == i_o)[picks_source].float().mean()))
     mean = lambda v: sum(v) / len(v)  # noqa: E731
     return {
         "run": str(run_dir), "step": int(ckpt.stem.split("_")[-1]), "states": states, "repeats": repeats,
@@ -60,6 +65,9 @@ def compare(run_dir: Path, states: int, repeats: int) -> dict:
         "ea_mean_fp32": float(select_guidance(score(torch.float32, 0))[1].mean()),
         "ea_abs_diff_bf16": mean(ea_err_bf16), "ea_abs_diff_resampled": mean(ea_err_resample),
         "states_guided_by_a_source_fp32": mean(source_share),
+        "argmax_agreement_bf16_vs_fp32_where_fp32_picks_a_source": mean(src_same_bf16) if src_same_bf16 else None,
+        "argmax_agreement_fp32_resampled_where_fp32_picks_a_source":
+            mean(src_same_resample) if src_same_resample else None,
     }
 
 

@@ -4,6 +4,7 @@ import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.envs.toy import GoToGoalSource
+from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import Trainer, train
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_metrics
 
@@ -36,7 +37,7 @@ def test_source_outputs_survive_save_and_resume(tmp_path):
     src = GoToGoalSource()
     train(cup_cfg(tmp_path / "r", steps=500), sources=[src])
     saved = load_checkpoint(latest_checkpoint(tmp_path / "r"))["buffer"]["rows"]
-    resumed = Trainer(cup_cfg(tmp_path / "r", steps=1000, resume=True), sources=[src])
+    resumed = GroupTrainer([cup_cfg(tmp_path / "r", steps=1000, resume=True)], sources=[src]).members[0]
     assert torch.equal(resumed.buffer.data["source_mean"][:500], saved["source_mean"])
     assert torch.count_nonzero(saved["source_mean"]) > 0
 

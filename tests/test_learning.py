@@ -3,6 +3,13 @@
 SAC must solve the dense task; on the sparse-reward task CUP with a useful source must learn
 clearly faster than SAC, and CUP with only random sources must not fall clearly behind SAC.
 Runs are deterministic for a given machine, so these are regression tests of learning itself.
+The four seeds of each arm train in one process (cuprl.training.group), which costs about what two
+seeds alone did.
+
+The sparse-task margins were set from 8 seeds of each arm (seeds 0-7, benchmarks/results/learning_test_budget/
+seeds8.txt): CUP reached success 1.0 at 5k steps on all 8, SAC on 3 of 8 (mean 0.81; 0.88 on seeds 0-3 and 0.75
+on 4-7), and over the last three evaluations CUP led by +0.10 (seeds 0-3: +0.11). A broken KL term leaves CUP
+at SAC's level, which these margins refuse.
 """
 
 import functools
@@ -13,11 +20,12 @@ import pytest
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.envs.toy import GoToGoalSource
 from cuprl.sources import RandomSource
+from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import train
 from cuprl.training.rundir import read_metrics
 
 pytestmark = pytest.mark.slow
-SEEDS = (0, 1)
+SEEDS = (0, 1, 2, 3)
 
 
 def _cfg(task, algo, seed, steps, run_dir):
@@ -29,16 +37,16 @@ def _cfg(task, algo, seed, steps, run_dir):
 
 
 @functools.cache
-def _success_curve(kind: str, seed: int, tmp_root: str) -> np.ndarray:
-    """Evaluation success after each 1000 steps of 5000, on cuprl/PointGoalSparse-v0."""
+def _success_curves(kind: str, tmp_root: str) -> np.ndarray:
+    """Evaluation success after each 1000 steps of 5000 on cuprl/PointGoalSparse-v0, one row per seed."""
     algo, sources = {
         "sac": ("sac", None),
         "cup-useful": ("cup", [GoToGoalSource()]),
         "cup-random": ("cup", [RandomSource(4, 2, seed=1), RandomSource(4, 2, seed=2)]),
     }[kind]
-    run_dir = f"{tmp_root}/{kind}-{seed}"
-    train(_cfg("cuprl/PointGoalSparse-v0", algo, seed, 5000, run_dir), sources)
-    return np.array([r["eval/success_rate"] for r in read_metrics(run_dir)])
+    cfgs = [_cfg("cuprl/PointGoalSparse-v0", algo, s, 5000, f"{tmp_root}/{kind}-{s}") for s in SEEDS]
+    GroupTrainer(cfgs, sources).run()
+    return np.array([[r["eval/success_rate"] for r in read_metrics(c.run_dir)] for c in cfgs])
 
 
 @pytest.fixture(scope="module")
@@ -55,15 +63,12 @@ def test_sac_solves_dense_point_goal(tmp_path):
 # Both sparse-task tests compare against the same SAC curves (cached per process): one xdist worker.
 @pytest.mark.xdist_group("point-goal-sparse")
 def test_cup_with_useful_source_learns_faster_than_sac(root):
-    cup = np.mean([_success_curve("cup-useful", s, root) for s in SEEDS], axis=0)
-    sac = np.mean([_success_curve("sac", s, root) for s in SEEDS], axis=0)
-    # area under the success curve over 5000 steps, mean of two seeds
-    assert cup.mean() >= sac.mean() + 0.1, (cup.round(2), sac.round(2))
-    assert cup[-1] >= 0.9
+    cup, sac = _success_curves("cup-useful", root).mean(0), _success_curves("sac", root).mean(0)
+    assert cup[-1] >= 0.95 and cup[-1] >= sac[-1] + 0.1, (cup.round(2), sac.round(2))
+    assert cup[-3:].mean() >= sac[-3:].mean() + 0.05, (cup.round(2), sac.round(2))  # faster, not only at the end
 
 
 @pytest.mark.xdist_group("point-goal-sparse")
 def test_cup_with_random_sources_stays_close_to_sac(root):
-    cup = np.mean([_success_curve("cup-random", s, root) for s in SEEDS], axis=0)
-    sac = np.mean([_success_curve("sac", s, root) for s in SEEDS], axis=0)
+    cup, sac = _success_curves("cup-random", root).mean(0), _success_curves("sac", root).mean(0)
     assert cup[-2:].mean() >= sac[-2:].mean() - 0.2, (cup.round(2), sac.round(2))

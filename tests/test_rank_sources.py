@@ -82,6 +82,16 @@ def test_disagreement_warning_fires_when_the_critic_favours_a_poor_source():
     # before the critic picks any source, its EA still orders them
     rows = rs.assign_ranks([row("reach", 0.0, 4.0, 0.0, -0.2), row("push", 0.15, 74.0, 0.0, -0.4)])
     assert "expected advantages rank reach first" in rs.disagreement(rows)
+    # no source succeeds at all (peg-insert-side-v3): the recommendation says so, and still names the favourite
+    rows = rs.assign_ranks([row("reach", 0.0, 5.0, 0.0, -0.33), row("push", 0.0, 25.0, 0.0, -0.52)])
+    text = rs.recommend(rows, None, rs.disagreement(rows))
+    assert text.startswith("no source succeeds alone") and "leave reach out" in text
+    # EAs within EA_MARGIN of each other (hammer-v3's short run) are no preference
+    rows = rs.assign_ranks([row("reach", 0.9, 259.0, 0.0, -0.748), row("pick", 0.1, 153.0, 0.0, -0.747)])
+    assert rs.disagreement(rows) is None and "cannot tell the sources apart" in rs.recommend(rows, None, None)
+    # the critic's favourite acts about as well alone as the best (push-wall-v3's push and pick-place)
+    rows = rs.assign_ranks([row("pick", 0.1, 1749.0, 0.015), row("push", 0.1, 1625.0, 0.040)])
+    assert rs.disagreement(rows) is None and "about as well alone" in rs.recommend(rows, None, None)
     # agreement, a tie for best alone, or no critic evidence: no warning
     assert rs.disagreement(rs.assign_ranks([row("a", 0.5, 10.0, 0.3), row("b", 0.0, 1.0, 0.1)])) is None
     assert rs.disagreement(rs.assign_ranks([row("a", 0.0, 0.0, 0.0), row("b", 0.0, 0.0, 0.3)])) is None

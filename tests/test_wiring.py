@@ -18,6 +18,7 @@ of its draws, and a CUP run with `cup.preview_every` 0 and 1 trains identically 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -29,6 +30,7 @@ from torch import nn
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.learners.cup import CUPLearner
 from cuprl.learners.sac import SACLearner
+from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import Trainer
 from cuprl.training.rundir import read_metrics
 
@@ -156,13 +158,19 @@ def edge_cfg(run_dir, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-@pytest.fixture(scope="module")
-def edge_run(tmp_path_factory):
+@pytest.fixture(scope="module", params=["one-run Trainer", "GroupTrainer"])
+def edge_run(tmp_path_factory, request):
     """A finished CUP run (with a trainable linear source: its outputs differ at obs and next_obs) on the
-    terminating test env; CUP stores everything SAC stores, plus the sources' outputs."""
-    trainer = Trainer(edge_cfg(tmp_path_factory.mktemp("edge") / "run", algo="cup",
-                               cup=CUPConfig(kl_start=200, score_precision="fp32")),
-                      sources=[LinearSource("lin", observation_dim=4, seed=3)])
+    terminating test env; CUP stores everything SAC stores, plus the sources' outputs. Both trainers: the
+    one-run `Trainer` (the baselines' path) and the stacked `GroupTrainer` (SAC's and CUP's; two seeds)."""
+    cfg = edge_cfg(tmp_path_factory.mktemp("edge") / "run", algo="cup", cup=CUPConfig(kl_start=200,
+                                                                                       score_precision="fp32"))
+    sources = [LinearSource("lin", observation_dim=4, seed=3)]
+    if request.param == "GroupTrainer":
+        group = GroupTrainer([cfg, dataclasses.replace(cfg, seed=cfg.seed + 1, run_dir=f"{cfg.run_dir}-b")], sources)
+        group.run()
+        return group.members[0]
+    trainer = Trainer(cfg, sources=sources)
     trainer.run()
     return trainer
 
@@ -210,10 +218,20 @@ def test_a_stored_terminal_row_targets_its_reward_alone(edge_run):
     rows = data["terminated"].nonzero().squeeze(1)
     assert len(rows) >= 5
     batch = {k: v[rows] for k, v in data.items()}
-    learner = copy.deepcopy(edge_run.learner)
-    with torch.no_grad():
-        want = (learner.critic(batch["obs"], batch["action"]) - batch["reward"]).pow(2).mean(1).sum()
-    got = learner.critic_step({**batch, "next_obs": batch["next_obs"].flip(0) * 3.0})["loss/critic"]
+    scrambled = {**batch, "next_obs": batch["next_obs"].flip(0) * 3.0}
+    group = getattr(edge_run, "_group", None)
+    if group is None:  # the one-run learner
+        learner = copy.deepcopy(edge_run.learner)
+        with torch.no_grad():
+            want = (learner.critic(batch["obs"], batch["action"]) - batch["reward"]).pow(2).mean(1).sum()
+        got = learner.critic_step(scrambled)["loss/critic"]
+    else:  # the stacked learner of the group: run 0 gets these rows (the other run the same)
+        learner = copy.deepcopy(group.learner)
+        runs = learner.runs
+        with torch.no_grad():
+            q = learner.critic(batch["obs"].expand(runs, -1, -1), batch["action"].expand(runs, -1, -1))[0]
+            want = (q - batch["reward"]).pow(2).mean(1).sum()
+        got = learner.critic_step({k: v.expand(runs, *v.shape) for k, v in scrambled.items()})["loss/critic"][0]
     torch.testing.assert_close(got, want, **TOL)
 
 
@@ -298,19 +316,21 @@ SELECTION = ("cup/select/", "cup/ea", "cup/weight")
 TIMING = ("time_s", "steps_per_s")
 
 
-def preview_run(run_dir, every: int) -> tuple[list[dict[str, float]], dict]:
+def preview_run(run_dir, every: int, grouped: bool) -> tuple[list[dict[str, float]], dict]:
     cfg = TrainConfig(task="cuprl/PointGoal-v0", algo="cup", steps=400, seed=4, run_dir=str(run_dir),
                       random_steps=150, eval_every=200, eval_episodes=2, buffer_size=2000, progress=False,
                       sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"),
                       cup=CUPConfig(kl_start=10_000, preview_every=every, score_precision="fp32"))
-    trainer = Trainer(cfg, sources=[LinearSource("lin", observation_dim=4, seed=1)])
-    trainer.run()
+    sources = [LinearSource("lin", observation_dim=4, seed=1)]
+    trainer = GroupTrainer([cfg], sources).members[0] if grouped else Trainer(cfg, sources=sources)
+    (trainer._group if grouped else trainer).run()
     return read_metrics(run_dir), trainer.learner.state_dict()
 
 
-def test_the_preview_leaves_training_unchanged(tmp_path):
-    rows_off, state_off = preview_run(tmp_path / "off", 0)
-    rows_on, state_on = preview_run(tmp_path / "on", 1)
+@pytest.mark.parametrize("grouped", [False, True], ids=["one-run Trainer", "GroupTrainer"])
+def test_the_preview_leaves_training_unchanged(tmp_path, grouped):
+    rows_off, state_off = preview_run(tmp_path / "off", 0, grouped)
+    rows_on, state_on = preview_run(tmp_path / "on", 1, grouped)
     assert [r["step"] for r in rows_on] == [200.0, 400.0] and rows_on[-1]["num_updates"] > 200
     assert all("cup/select/lin" in r for r in rows_on) and not any("cup/select/lin" in r for r in rows_off)
     assert 0.0 < rows_on[-1]["cup/select/lin"] < 1.0  # the preview did score (both candidates were chosen)

@@ -4,7 +4,8 @@ Two kinds of evidence, side by side, because either alone misleads:
 
 - **acting alone**: each source drives the target task by itself for N fresh-goal episodes, with its
   deterministic (mean) action and with sampled actions: success, return, and how far its actions are
-  from the target's early SAC policy along the states it visits. This is what a source *would* earn.
+  from the target's early SAC policy along the states it visits (the CUP run's exported actor at its end:
+  CUP's policy is a SAC policy plus guidance). This is what a source *would* earn.
 - **what CUP's critic thinks**: a short CUP run (or an existing one): the share of states on which the
   critic picks each source as guidance over the run's last part (metrics.csv's `cup/select/<name>`),
   and each source's mean expected advantage over the target along one episode
@@ -45,6 +46,17 @@ DEFAULT_STEPS = 12_000
 """env steps of the short CUP run: the cpu preset's 10k before the KL starts, then 2k of scoring"""
 LAST_FRACTION = 0.25
 """the part of the rows after the KL start (the latest ones) that the selection share averages"""
+SELECT_MARGIN = 0.02
+"""selection shares closer than this (2% of the states) do not make one source the critic's favourite"""
+EA_MARGIN = 0.10
+"""nor do mean EAs closer than this fraction of the larger magnitude"""
+ALONE_SUCCESS_MARGIN = 0.2
+ALONE_RETURN_MARGIN = 0.5
+"""a source is clearly worse alone than the best one when its success is lower by ALONE_SUCCESS_MARGIN (2 of 10
+episodes) or its return by more than ALONE_RETURN_MARGIN of the best's magnitude; closer is within the noise of
+a few episodes (push-wall-v3's push and pick-place swap places between 10 and 20 episodes)"""
+SHORT_RUN_BUFFER = 100_000
+"""replay capacity of the short CUP run"""
 SAMPLE_TAG = 11
 """derive_seed tag of the sampled-action generator (1-8 are the trainers', cuprl.training.skeleton)"""
 CSV_COLUMNS = ("source", "success_alone", "return_alone", "cup_select", "cup_ea", "success_sampled",
@@ -297,15 +309,17 @@ def short_cup_config(target: str, steps: int, seed: int, run_dir: Path, specs: S
                      base: TrainConfig | None = None, progress: bool = True) -> TrainConfig:
     """The short CUP run's settings: `base` (default: the cpu preset's CUP) on `target`, with about 14
     evaluations of one episode (rows for the selection-over-time figure, at little cost), one checkpoint
-    at the end (for the EA) and a replay buffer no larger than the run."""
+    at the end (for the EA) and a replay buffer of SHORT_RUN_BUFFER transitions (the preset's 1M would
+    allocate ~0.4 GB; a run shorter than this never fills either, so it learns the same). Only settings a
+    resume may change depend on `steps`, so a rerun with a larger --steps continues the run."""
     from cuprl.config import preset
 
     cfg = base if base is not None else preset("cpu", "cup")
     every = max(500, round(steps / 14 / 500) * 500)
     return dataclasses.replace(
         cfg, task=target, algo="cup", steps=steps, seed=seed, run_dir=str(run_dir), sources=tuple(specs),
-        eval_every=every, eval_episodes=1, checkpoint_every=steps, buffer_size=max(steps, cfg.sac.batch_size),
-        progress=progress, resume=True,
+        eval_every=every, eval_episodes=1, checkpoint_every=steps,
+        buffer_size=max(SHORT_RUN_BUFFER, cfg.sac.batch_size), progress=progress, resume=True,
     )
 
 
@@ -407,31 +421,56 @@ def assign_ranks(rows: list[SourceRow]) -> list[SourceRow]:
 
 
 def critic_favourite(rows: list[SourceRow]) -> SourceRow | None:
-    """The source CUP's critic ranks first (most picked, else highest EA), or None without the evidence."""
+    """The source CUP's critic clearly ranks first, or None (no evidence, or no clear first).
+
+    Clearly: picked on SELECT_MARGIN more of the states than any other source; or, among the sources
+    whose shares are that close (a short run's are all 0), a mean EA above the runner-up's by more than
+    EA_MARGIN of the larger magnitude. The margins keep noise from being read as a preference (hammer-v3's
+    short run had EAs of -0.747, -0.748 and -0.751); they are round numbers, not tuned."""
     if not rows or not all(_finite(r.cup_select) for r in rows):
         return None
-    favourite = max(rows, key=cup_key)
-    return favourite if favourite.cup_select > 0 or _finite(favourite.cup_ea) else None
+    by_select = sorted(rows, key=lambda r: r.cup_select, reverse=True)
+    top = by_select[0]
+    if top.cup_select > 0 and (len(rows) == 1 or top.cup_select - by_select[1].cup_select >= SELECT_MARGIN):
+        return top
+    close = sorted((r for r in rows if top.cup_select - r.cup_select < SELECT_MARGIN and _finite(r.cup_ea)),
+                   key=lambda r: r.cup_ea, reverse=True)
+    if len(close) < 2:
+        return close[0] if close else None
+    a, b = close[0].cup_ea, close[1].cup_ea
+    return close[0] if a - b > EA_MARGIN * max(abs(a), abs(b)) else None
 
 
 def _critic_view(favourite: SourceRow, other: SourceRow) -> str:
-    if favourite.cup_select > 0:
+    ea = (f"its expected advantages rank {favourite.source} first (mean EA {favourite.cup_ea:+.3f}; "
+          f"{other.source}: {other.cup_ea:+.3f})")
+    if favourite.cup_select - other.cup_select >= SELECT_MARGIN:
         return (f"CUP's critic picks {favourite.source} most ({favourite.cup_select:.0%} of states; "
                 f"{other.source}: {other.cup_select:.0%})")
-    return (f"CUP's critic picks no source yet (the target on every state), and its expected advantages rank "
-            f"{favourite.source} first (mean EA {favourite.cup_ea:+.3f}; {other.source}: {other.cup_ea:+.3f})")
+    if favourite.cup_select < SELECT_MARGIN:
+        return f"CUP's critic picks (almost) no source yet (the target on nearly every state), and {ea}"
+    return (f"CUP's critic picks {favourite.source} and {other.source} about as often ({favourite.cup_select:.0%}, "
+            f"{other.cup_select:.0%}), and {ea}")
+
+
+def clearly_worse_alone(row: SourceRow, best: SourceRow) -> bool:
+    """`row` acts clearly worse alone than `best` (the margins above), not just within a few episodes' noise."""
+    s_row, s_best = alone_key(row)[0], alone_key(best)[0]
+    return (s_best - s_row >= ALONE_SUCCESS_MARGIN - 1e-9
+            or best.return_alone - row.return_alone > ALONE_RETURN_MARGIN * abs(best.return_alone))
 
 
 def disagreement(rows: list[SourceRow]) -> str | None:
-    """A warning when CUP's critic favours a source other than the one that acts best alone, or None.
+    """A warning when CUP's critic clearly favours a source that acts clearly worse alone than the best one.
 
-    Nothing is said without CUP evidence or when the best source alone is tied with another."""
+    Nothing is said without CUP evidence, without a clear favourite (`critic_favourite`), or when the
+    favourite acts about as well alone as the best (`clearly_worse_alone`)."""
     favourite = critic_favourite(rows)
     if favourite is None or len(rows) < 2:
         return None
     ranked = sorted(rows, key=alone_key, reverse=True)
-    best, second = ranked[0], ranked[1]
-    if alone_key(best) == alone_key(second) or favourite.source == best.source:
+    best = ranked[0]
+    if favourite.source == best.source or not clearly_worse_alone(favourite, best):
         return None
     place = ranked.index(favourite) + 1
     return (f"the rankings disagree: {best.source} acts best alone ({_perf(best.success_alone, best.return_alone)}), "
@@ -463,13 +502,24 @@ def recommend(rows: list[SourceRow], target_alone: AloneResult | None, warning: 
         return (f"{best.source} and {ranked[1].source} do exactly as well alone ({how}); acting alone cannot "
                 "tell them apart")
     favourite = critic_favourite(rows)
+    if all(r.success_alone == 0 for r in rows):  # a task with a success flag, and not one success
+        return (f"no source succeeds alone in any episode (best return: {best.source}, {best.return_alone:.0f}); "
+                "reuse is unlikely to pay early: compare against SAC before a long CUP run"
+                + (f", and leave {favourite.source} out: CUP's critic favours it but it acts worse alone"
+                   if warning and favourite is not None else ""))
     if warning and favourite is not None:
         return (f"reuse {best.source} first ({how}); CUP's critic favours {favourite.source}, which acts worse "
                 "alone: consider a CUP run without it, and compare against SAC before trusting CUP here")
     if favourite is not None and favourite.source == best.source:
-        view = (f"CUP's critic picks it most ({best.cup_select:.0%} of states)" if best.cup_select > 0 else
-                "CUP's critic's expected advantages rank it first, though it picks no source yet")
+        view = (f"CUP's critic picks it most ({best.cup_select:.0%} of states)" if best.cup_select >= SELECT_MARGIN
+                else "CUP's critic's expected advantages rank it first, though it picks (almost) no source yet")
         return f"reuse {best.source}: best acting alone ({how}), and {view}"
+    if favourite is not None:
+        return (f"reuse {best.source} first ({how}); CUP's critic favours {favourite.source}, which acts about as "
+                f"well alone ({_perf(favourite.success_alone, favourite.return_alone)})")
+    if all(_finite(r.cup_select) for r in rows):
+        return (f"reuse {best.source} first ({how}); CUP's critic cannot tell the sources apart yet (selection "
+                "shares and expected advantages too close)")
     return f"reuse {best.source} first ({how})"
 
 

@@ -85,35 +85,48 @@ SAC_STEPS_PER_S = {("cpu", "fp32"): 150.0, ("paper", "fp32"): 21.0, ("paper", "b
 COST_VS_SAC = {m.name: m.cost_vs_sac for m in METHODS.values()}
 
 
+# env steps per second per core of S seeds trained in one process, relative to one run per process (SAC and CUP
+# at the cpu preset, whole processes side by side: benchmarks/results/group_speed/); sizes between use the
+# largest measured size below them
+GROUP_SPEEDUP = {1: 1.0}
+
+
+def group_speedup(size: int) -> float:
+    return GROUP_SPEEDUP[max(s for s in GROUP_SPEEDUP if s <= max(size, 1))]
+
+
 def estimate_line(planned, workers: int | None) -> str:
-    """A rough wall-clock estimate of the runs still to train (new ones, and the rest of resumed ones)."""
+    """A rough wall-clock estimate of the runs still to train (new ones, and the rest of resumed ones), packed
+    into jobs as the sweep packs them (seeds of one config in one process)."""
     import os
 
+    from cuprl.experiments.sweep_scheduler import pack_jobs
     from cuprl.training.rundir import latest_checkpoint
 
-    seconds, todo = 0.0, 0
-    for spec, state in planned:
-        if state not in ("new", "resume"):
-            continue
-        c = spec.config
-        done = 0
-        ckpt = latest_checkpoint(spec.run_dir) if state == "resume" else None
-        if ckpt is not None:
-            done = int(ckpt.stem.split("_")[1])
-        precision = c.sac.precision.replace("auto", "fp32")  # the rates were measured in fp32 and bf16
-        rate = SAC_STEPS_PER_S.get((c.preset, precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
-        seconds += max(c.steps - done, 0) / rate
-        todo += 1
-    if not todo:
-        return "estimated time: nothing left to train"
     if workers:
         cores = workers
     else:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    todo = {spec.key: spec for spec, state in planned if state in ("new", "resume")}
+    if not todo:
+        return "estimated time: nothing left to train"
+    seconds = 0.0
+    jobs = pack_jobs(todo, list(todo), cores)
+    for job in jobs:
+        job_seconds = 0.0
+        for key in job:
+            c = todo[key].config
+            ckpt = latest_checkpoint(todo[key].run_dir) if todo[key].run_dir.is_dir() else None
+            done = int(ckpt.stem.split("_")[1]) if ckpt is not None else 0
+            precision = c.sac.precision.replace("auto", "fp32")  # the rates were measured in fp32 and bf16
+            rate = SAC_STEPS_PER_S.get((c.preset, precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
+            job_seconds += max(c.steps - done, 0) / rate
+        seconds += job_seconds / group_speedup(len(job))
     hours = seconds / 3600
-    return (f"estimated time: ~{hours:.1f} core-hours for {todo} run(s), ~{hours / max(min(cores, todo), 1):.1f} h "
-            f"wall with {min(cores, todo)} at once (CPU rates of docs/experiments.md, 2-core reference machine; "
-            "more sources cost more; GPUs not measured)")
+    at_once = min(cores, len(jobs))
+    return (f"estimated time: ~{hours:.1f} core-hours for {len(todo)} run(s) in {len(jobs)} process(es), "
+            f"~{hours / max(at_once, 1):.1f} h wall with {at_once} at once (CPU rates of docs/experiments.md, "
+            "2-core reference machine; more sources cost more; GPUs not measured)")
 
 
 def _split(value: str | None) -> list[str] | None:

@@ -24,8 +24,8 @@ class RankArgs:
     """Rank source policies for a target task before a long run: each source acting alone (success, return,
     distance from the early target policy's actions) beside what CUP's critic makes of it in a short CUP run
     (selection share, expected advantage). Writes OUT/ranking.csv, ranking.json and rank_sources.png, prints
-    the ranked table and a one-line recommendation, and warns when the two rankings disagree. About 4 min on
-    2 CPU cores with the defaults on Meta-World (docs/rank_sources.md)."""
+    the ranked table and a one-line recommendation, and warns when the two rankings disagree. About 3 min on
+    2 idle CPU cores with the defaults on Meta-World (docs/rank_sources.md)."""
 
     target: Annotated[str, hint(metavar="TASK")]
     """target task: a Meta-World v3 name or a Gymnasium id"""

@@ -96,7 +96,7 @@ def run_demo(demo: DemoConfig) -> Path:
     cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
     console.print(f"cuprl demo: CUP vs SAC on {demo.target}, sources {', '.join(demo.sources)}, {demo.steps} env "
                   f"steps x seeds {demo.seed_list()}, evaluation every {demo.eval_every} steps, {demo.workers} "
-                  f"worker processes -> {out}/", highlight=False)
+                  f"worker processes (each method's seeds stacked in one) -> {out}/", highlight=False)
     console.print(f"  CUP: {cup_settings(cup_cfg)}", highlight=False)
     t0 = time.time()
     summary = run_sweep(runs, workers=demo.workers, ea=True, console=console)
@@ -113,8 +113,15 @@ def run_demo(demo: DemoConfig) -> Path:
 def cup_settings(cfg: TrainConfig) -> str:
     """The CUP settings a reader needs to judge the verdict, in one line."""
     c, s = cfg.cup, cfg.sac
+    scoring = c.score_precision
+    if scoring == "auto":  # what auto means on this machine (cuprl.precision; each run records its own choice)
+        from cuprl.precision import auto_precision
+
+        rows = c.num_samples * s.batch_size * (len(cfg.source_specs()) + 1)
+        value, record = auto_precision("score", cfg.device, 39 + 4, s.hidden, rows)
+        scoring = f"auto = {value} here ({record['how']})"
     return (f"initial temperature {s.init_temperature:g}, KL from {c.kl_start} steps, Eq. 7 log-density "
-            f"{c.score_log_prob}, scoring in {c.score_precision}, guided exploration {c.guided_exploration:g}, "
+            f"{c.score_log_prob}, scoring in {scoring}, guided exploration {c.guided_exploration:g}, "
             f"source mean limit {cfg.source_mean_limit}")
 
 

@@ -38,6 +38,7 @@ class SweepDisplay:
         self.todo_steps = {key: specs[key].config.steps for key in todo}
         self.last_line = time.monotonic()
         self.eta_state = {"done": 0.0, "time": self.last_line}  # (re)started when training starts
+        self.expected = ExpectedTime(specs, self.todo_steps)
 
     def _print(self, text: str, markup: bool = True) -> None:
         # run keys and error messages may hold brackets: those lines are printed without markup
@@ -67,6 +68,7 @@ class SweepDisplay:
         # the clocks start with the training, not with a backend's start-up (a Ray instance takes seconds)
         self.last_line = time.monotonic()
         self.eta_state = {"done": 0.0, "time": self.last_line}
+        self.expected.start(self.last_line)
         self.bar.__enter__()
         self.overall = self.bar.add_task("[bold]runs finished", total=len(self.specs), info="")
         return self
@@ -97,6 +99,9 @@ class SweepDisplay:
                   f"{summary.count('running')}  failed {summary.count('failed')}  "
                   f"pending {summary.count('pending') + summary.count('queued')}")
         self.bar.update(self.overall, completed=finals, info=counts)
+        line = self.expected.update(summary, time.monotonic())
+        if line and self.show_progress:
+            self._print(line)
         if self.show_progress and not self.live and time.monotonic() - self.last_line > HEARTBEAT_S:
             self._print(f"runs of {len(self.specs)}: {counts}  "
                         f"{eta_line(summary, self.specs, self.todo_steps, self.eta_state)}")
@@ -126,3 +131,48 @@ def eta_line(summary: SweepSummary, specs: dict[str, RunSpec], todo_steps: dict[
     else:
         eta = f"ETA {(total - done) / rate / 60:.0f} min" if rate > 0 else "ETA -"
     return f"env steps {done}/{total}, {rate:.0f} steps/s, {eta}"
+
+
+class ExpectedTime:
+    """The sweep's expected wall time, printed once the runs have left the uniform-random phase and again
+    once CUP's KL term has started (the two changes of pace), from the env steps per second this machine
+    measured since: `MEASURE_S` seconds into each phase, one line."""
+
+    MEASURE_S = 30.0
+
+    def __init__(self, specs: dict[str, RunSpec], todo_steps: dict[str, int]):
+        self.specs, self.todo_steps = specs, todo_steps
+        cfgs = [specs[k].config for k in todo_steps]
+        # the step marks where the pace changes: after the random phase, and after the KL start of CUP runs
+        self.marks = sorted({c.random_steps for c in cfgs} | {c.cup.kl_start for c in cfgs
+                                                              if c.algo == "cup" and c.cup.kl_start < c.steps})
+        self.phase = 0
+        self.t0 = 0.0
+        self.window: tuple[float, int] | None = None  # (time, env steps done) when the phase was entered
+
+    def start(self, now: float) -> None:
+        self.t0, self.phase, self.window = now, 0, None
+
+    def update(self, summary: SweepSummary, now: float) -> str | None:
+        if self.phase >= len(self.marks):
+            return None
+        done, steps = 0, []
+        for key, total in self.todo_steps.items():
+            rec = summary.runs[key]
+            step = total if rec["status"] in FINAL_STATES else int(rec.get("step") or 0)
+            done += step
+            if rec["status"] == "running":
+                steps.append(step)
+        if not steps or min(steps) < self.marks[self.phase]:
+            return None
+        if self.window is None:
+            self.window = (now, done)
+            return None
+        t, d = self.window
+        if now - t < self.MEASURE_S or done <= d:
+            return None
+        rate = (done - d) / (now - t)
+        left = (sum(self.todo_steps.values()) - done) / rate
+        self.phase, self.window = self.phase + 1, None
+        return (f"expected: about {left / 60:.0f} min more, {(now - self.t0 + left) / 60:.0f} min in all "
+                f"({rate:.0f} env steps/s measured on this machine since step {self.marks[self.phase - 1]})")

@@ -66,7 +66,7 @@ def candidate_scores(
     if log_prob == "tanh":
         lp = lp - tanh_log_det(u).sum(-1)
     elif log_prob == "gaussian":
-        lp[0, :, -1] = lp[0, :, -1] - tanh_log_det(u[0, :, -1]).sum(-1)
+        lp[0, ..., -1] = lp[0, ..., -1] - tanh_log_det(u[0, ..., -1, :]).sum(-1)
     else:
         raise ValueError(f"log_prob must be 'tanh' or 'gaussian', got {log_prob!r}")
     obs_rep = obs.unsqueeze(-2).unsqueeze(0).expand(*u.shape[:-1], obs.shape[-1])  # (k, ..., B, C, D)
