@@ -5,10 +5,13 @@
 Whole processes (`cuprl train`, start-up included), at the cpu preset on hammer-v3 with the demo's zoo
 sources, KL on from the first update (`--cup.kl-start 0`), one torch thread, each pinned to one core:
 
-1. side by side: a process training a group of 6 seeds on core 0 while core 1 trains single runs back to
-   back until it ends; then the cores swapped. Rate per core = env steps the process made / its wall time.
-2. the curve over S runs per process (S = --sizes), each S on core 0 with single runs on core 1 meanwhile
-   (the same contention as in 1), and a breakdown of where a group's time goes (--profile-size).
+1. side by side (two idle cores): a process training a group of 6 seeds on core 0 while core 1 trains
+   single runs back to back until it ends; then the cores swapped. Rate per core = env steps the process
+   made / its wall time. `--core N` instead: everything on core N, alternating a group of 6 and six single
+   runs one after another (for a machine whose other core is busy with something steady).
+2. the curve over S runs per process: the stacked update alone, seconds per run-update at each S
+   (cuprl.training.group.best_group_size's timing, the same numbers `auto` packing uses), and a breakdown
+   of where a whole group's time goes (--profile-size).
 
 State the CPU: the script writes `lscpu`'s model name and flags next to the numbers.
 """
@@ -41,6 +44,7 @@ def command(algo: str, seeds: list[int], run_dir: Path, steps: int, random_steps
     if algo == "cup":
         cmd += ["--sources", SOURCES, "--cup.kl-start", "0"]
     cmd += ["--seeds", ",".join(map(str, seeds))] if len(seeds) > 1 else ["--seed", str(seeds[0])]
+    cmd += ["--buffer-size", "20000"]  # the runs are short: a 1M buffer per seed would only cost allocation
     return cmd
 
 
@@ -79,7 +83,44 @@ def side_by_side(algo: str, size: int, group_core: int, work: Path, steps: int, 
             "ratio": round((size * steps / group_wall) / (steps / single), 3)}
 
 
-def profile(algo: str, size: int, steps: int, random_steps: int, work: Path) -> dict:
+def alternating(algo: str, size: int, core: int, work: Path, steps: int, random_steps: int, tag: str) -> dict:
+    """On one core: the group of `size`, then `size` single runs one after another."""
+    t0 = time.perf_counter()
+    p = launch(command(algo, list(range(size)), work / f"{tag}-group", steps, random_steps), core,
+               work / f"{tag}-group.log")
+    p.wait()
+    group_wall = time.perf_counter() - t0
+    singles = []
+    for n in range(size):
+        s0 = time.perf_counter()
+        q = launch(command(algo, [n], work / f"{tag}-single{n}", steps, random_steps), core, work / f"{tag}-s{n}.log")
+        q.wait()
+        singles.append(time.perf_counter() - s0)
+    if p.returncode or q.returncode:
+        raise RuntimeError(f"a run failed: {work}/{tag}-*.log")
+    return {"algo": algo, "size": size, "core": core, "group_wall_s": round(group_wall, 2),
+            "group_steps_per_s_per_core": round(size * steps / group_wall, 1),
+            "single_wall_s": round(sum(singles), 2),
+            "single_steps_per_s_per_core": round(size * steps / sum(singles), 1),
+            "ratio": round(sum(singles) / group_wall, 3)}
+
+
+def update_curve(algo: str, sizes: list[int]) -> list[dict]:
+    """Seconds per run-update of the stacked update at each size (cpu preset, hammer-v3's shapes)."""
+    import dataclasses
+
+    from cuprl.config import preset
+    from cuprl.training import group
+
+    cfg = dataclasses.replace(preset("cpu", algo), task="hammer-v3", sources=tuple(SOURCES.split(",")) if algo == "cup"
+                              else ())
+    group.PROBE_SIZES = tuple(sizes)
+    chosen, seconds = group.best_group_size(cfg, 39, 4, max_size=max(sizes))
+    return [{"algo": algo, "size": k, "ms_per_run_update": round(v * 1000, 2),
+             "vs_one_run": round(seconds[min(seconds)] / v, 3), "chosen": k == chosen} for k, v in seconds.items()]
+
+
+def profile(algo: str, size: int, steps: int, random_steps: int, work: Path, core: int = 0) -> dict:
     """Where a group's time goes: env stepping and buffer writes, batched inference, updates, evaluation."""
     code = f"""
 import json, time, torch
@@ -101,7 +142,7 @@ P.EnvPool.step = timed("env_step", orig_step)
 s = time.perf_counter(); G.train_group(cfgs); wall = time.perf_counter() - s
 print(json.dumps({{"wall_s": wall, **t}}))
 """
-    out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], capture_output=True, text=True,
+    out = subprocess.run(["taskset", "-c", str(core), sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "MUJOCO_GL": "egl"})
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-2000:])
@@ -123,6 +164,7 @@ def main() -> None:
     p.add_argument("--random-steps", type=int, default=500)
     p.add_argument("--profile-size", type=int, default=6)
     p.add_argument("--work", default="/tmp/cuprl-group-speed")
+    p.add_argument("--core", type=int, help="run everything on this core, alternating (default: both, side by side)")
     args = p.parse_args()
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
@@ -134,21 +176,25 @@ def main() -> None:
         (out / "group_speed.json").write_text(json.dumps(result, indent=2) + "\n")
 
     for algo in args.algos:
-        for core in (0, 1):  # alternate which core the group gets
-            row = side_by_side(algo, 6, core, work, args.steps, args.random_steps, f"{algo}-6v6-c{core}")
-            result["six_vs_six"].append(row)
-            print(row, flush=True)
+        if args.core is None:
+            for core in (0, 1):  # alternate which core the group gets
+                result["six_vs_six"].append(side_by_side(algo, 6, core, work, args.steps, args.random_steps,
+                                                         f"{algo}-6v6-c{core}"))
+                print(result["six_vs_six"][-1], flush=True)
+                save()
+        else:
+            result["six_vs_six"].append(alternating(algo, 6, args.core, work, args.steps, args.random_steps,
+                                                    f"{algo}-6v6"))
+            print(result["six_vs_six"][-1], flush=True)
             save()
     for algo in args.algos:
-        for size in args.sizes:
-            row = side_by_side(algo, size, 0, work, args.steps, args.random_steps, f"{algo}-S{size}")
-            result["curve"].append(row)
-            print(row, flush=True)
-            save()
+        result["curve"] += update_curve(algo, args.sizes)
+        print(result["curve"][-len(args.sizes):], flush=True)
+        save()
         if args.profile_size:
-            row = profile(algo, args.profile_size, args.steps, args.random_steps, work)
-            result["profile"].append(row)
-            print(row, flush=True)
+            result["profile"].append(profile(algo, args.profile_size, args.steps, args.random_steps, work,
+                                             args.core or 0))
+            print(result["profile"][-1], flush=True)
             save()
     with (out / "curve.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(result["curve"][0]))

@@ -25,14 +25,33 @@ def test_runs_differing_only_in_seed_share_a_job(tmp_path):
     specs.append(dataclasses.replace(_spec(tmp_path, "sac", 9), variant="sac-long",
                                      config=dataclasses.replace(_spec(tmp_path, "sac", 9).config, steps=2000)))
     by_key = {s.key: s for s in specs}
-    jobs = pack_jobs(by_key, list(by_key), workers=2)
+    record: dict = {}
+    jobs = pack_jobs(by_key, list(by_key), workers=2, group_size=12, record=record)
     assert [[by_key[k].seed for k in job] for job in jobs if by_key[job[0]].config.algo == "cup"] == [[0, 1, 2]]
     assert [len(job) for job in jobs if by_key[job[0]].config.algo == "multipolar"] == [1, 1, 1]  # not stacked
     assert any(job == [specs[-1].key] for job in jobs)  # other settings: a job of its own
     assert sorted(k for job in jobs for k in job) == sorted(by_key)
     # one core per job where there are few runs: 6 seeds on 2 workers -> two jobs of 3
     six = {s.key: s for s in (_spec(tmp_path, "sac", i) for i in range(6))}
-    assert [len(j) for j in pack_jobs(six, list(six), workers=2)] == [3, 3]
+    assert [len(j) for j in pack_jobs(six, list(six), workers=2, group_size=12)] == [3, 3]
+    # and never more per process than this machine runs fastest
+    assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=2)] == [2, 2, 2]
+    assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=lambda cfg: 1)] == [1] * 6
+    assert record == {"cuprl/PointGoal-v0 cup (3 seeds)": 3, "cuprl/PointGoal-v0 sac (3 seeds)": 3}
+
+
+def test_the_group_size_probe_times_the_runs_shapes(monkeypatch):
+    from cuprl.training import group
+
+    cfg = _spec(Path("/nonexistent"), "cup", 0).config
+    size, seconds = group.best_group_size(cfg, 4, 2, max_size=3)
+    assert size in (1, 2, 3) and sorted(seconds) == [1, 2, 3] and all(v > 0 for v in seconds.values())
+    # the choice: the largest size that beats every smaller one by the margin
+    group._probe.cache_clear()
+    per_group = {1: 1.0, 2: 1.2, 3: 1.7}  # seconds per update of the whole group: 1.0, 0.6, 0.57 per run
+    monkeypatch.setattr(group, "_time_update", lambda learner, batch: per_group[learner.runs])
+    assert group.best_group_size(cfg, 4, 2, max_size=3)[0] == 2  # 3 is faster, but not by 10%
+    group._probe.cache_clear()
 
 
 def test_the_expected_time_is_printed_after_each_change_of_pace(tmp_path):
@@ -50,3 +69,17 @@ def test_the_expected_time_is_printed_after_each_change_of_pace(tmp_path):
     # past the random phase (step 200 at t=20) and 30 s of measuring (t=50); then past the KL start and 30 s more
     assert [t for t, _ in lines] == [50, 85]
     assert "20 env steps/s" in lines[0][1] and "about 1 min more" in lines[0][1]
+
+
+def test_the_slowest_running_job_decides_the_expected_time(tmp_path):
+    specs = {s.key: s for s in (_spec(tmp_path, "cup", 0), _spec(tmp_path, "sac", 0))}
+    cup, sac = list(specs)
+    summary = SweepSummary(tmp_path / "status.json", runs={k: {"status": "running", "step": 0} for k in specs})
+    expected = ExpectedTime(specs, {k: 1000 for k in specs})
+    expected.start(0.0)
+    line = None
+    for t in range(0, 100, 5):  # SAC 20 steps/s, CUP 5: the sweep ends when CUP does, at t = 200
+        summary.runs[sac]["step"], summary.runs[cup]["step"] = min(1000, 250 + 20 * t), 250 + 5 * t
+        line = line or expected.update(summary, float(t))
+    # the whole sweep's rate would say 0.5 min more; CUP alone at 400 of 1000 needs 120 s
+    assert line is not None and "about 2 min more" in line, line

@@ -107,7 +107,12 @@ def run_sweep(
         gpus_per_run = 1.0 if runs[0].config.device.startswith("cuda") else 0.0
     be = make_backend(backend, workers, address, gpus_per_run, ea)
     display.starting(experiment, root, summary, be)
-    jobs = pack_jobs(specs, todo, workers or default_workers()) if pack else list(todo)
+    packing: dict[str, int] = {}
+    jobs = pack_jobs(specs, todo, workers or default_workers(), record=packing) if pack else list(todo)
+    if packing:  # how many seeds share a process, as this machine measured it (training.group.best_group_size)
+        summary.meta["seeds_per_process"] = packing
+        summary.write()
+        display.packing(packing)
     with display:
         schedule(summary, specs, jobs, be, display)
     display.ended(experiment, summary)

@@ -60,6 +60,11 @@ class SweepDisplay:
                     f"{backend.name}, up to {backend.capacity if backend.capacity < UNLIMITED else 'cluster-wide'} "
                     f"at once -> {root}/")
 
+    def packing(self, sizes: dict[str, int]) -> None:
+        shown = ", ".join(f"{k}: {v}" for k, v in sizes.items())
+        self._print(f"seeds per process (stacked networks; the size this machine trains fastest): {shown}",
+                    markup=False)
+
     def ended(self, experiment: str, summary: SweepSummary) -> None:
         self._print(f"sweep {experiment}: {summary.count('done')} trained, {summary.count('skipped')} already "
                     f"finished, {summary.count('failed')} failed -> {summary.status_path}")
@@ -136,7 +141,8 @@ def eta_line(summary: SweepSummary, specs: dict[str, RunSpec], todo_steps: dict[
 class ExpectedTime:
     """The sweep's expected wall time, printed once the runs have left the uniform-random phase and again
     once CUP's KL term has started (the two changes of pace), from the env steps per second this machine
-    measured since: `MEASURE_S` seconds into each phase, one line."""
+    measured since: `MEASURE_S` seconds into each phase, one line. Once every run has started, the slowest
+    run's own pace decides (a faster job that ends early does not speed up the others)."""
 
     MEASURE_S = 30.0
 
@@ -148,7 +154,7 @@ class ExpectedTime:
                                                               if c.algo == "cup" and c.cup.kl_start < c.steps})
         self.phase = 0
         self.t0 = 0.0
-        self.window: tuple[float, int] | None = None  # (time, env steps done) when the phase was entered
+        self.window: tuple[float, int, dict[str, int]] | None = None  # (time, steps done, each run's) at entry
 
     def start(self, now: float) -> None:
         self.t0, self.phase, self.window = now, 0, None
@@ -156,23 +162,29 @@ class ExpectedTime:
     def update(self, summary: SweepSummary, now: float) -> str | None:
         if self.phase >= len(self.marks):
             return None
-        done, steps = 0, []
+        steps: dict[str, int] = {}
+        done, pending = 0, False
         for key, total in self.todo_steps.items():
             rec = summary.runs[key]
             step = total if rec["status"] in FINAL_STATES else int(rec.get("step") or 0)
             done += step
+            pending |= rec["status"] in ("pending", "queued")
             if rec["status"] == "running":
-                steps.append(step)
-        if not steps or min(steps) < self.marks[self.phase]:
+                steps[key] = step
+        if not steps or min(steps.values()) < self.marks[self.phase]:
             return None
         if self.window is None:
-            self.window = (now, done)
+            self.window = (now, done, dict(steps))
             return None
-        t, d = self.window
+        t, d, before = self.window
         if now - t < self.MEASURE_S or done <= d:
             return None
         rate = (done - d) / (now - t)
-        left = (sum(self.todo_steps.values()) - done) / rate
+        if pending:  # runs still to start: the whole sweep's rate
+            left = (sum(self.todo_steps.values()) - done) / rate
+        else:  # every run started: the slowest one decides (jobs run at their own paces, side by side)
+            left = max((self.todo_steps[k] - s) / max((s - before.get(k, s)) / (now - t), 1e-9)
+                       for k, s in steps.items())
         self.phase, self.window = self.phase + 1, None
         return (f"expected: about {left / 60:.0f} min more, {(now - self.t0 + left) / 60:.0f} min in all "
                 f"({rate:.0f} env steps/s measured on this machine since step {self.marks[self.phase - 1]})")

@@ -13,7 +13,7 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
 from cuprl.experiments.grid import RunSpec
@@ -100,11 +100,14 @@ def _term_as_interrupt():
     return signal.signal(signal.SIGTERM, stop)
 
 
-def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int) -> list[list[str]]:
+def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
+              group_size: int | Callable[[Any], int] | None = None, record: dict | None = None) -> list[list[str]]:
     """The runs `todo` as jobs: runs whose configs differ only in seed (and run directory), of a method
     with a stacked learner, and whose checkpoints are at the same step, train together in one process
-    (cuprl.training.group); every other run is a job of its own. A set of such runs is cut into jobs of at
-    most ceil(runs / workers), so that every core gets work. Jobs keep the order of their first run."""
+    (cuprl.training.group); every other run is a job of its own. A set of such runs is cut into jobs of
+    at most ceil(runs / workers), so that every core gets work, and at most `group_size` (a number, or a
+    function of the config; default: `measured_group_size`, what this machine runs fastest). Jobs keep
+    the order of their first run. `record` (a dict) receives, per config set, the size used and why."""
     import dataclasses
     import json
     import math
@@ -124,4 +127,35 @@ def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int) -> l
         ckpt = latest_checkpoint(specs[key].run_dir) if specs[key].run_dir.is_dir() else None
         shared = json.dumps(to_dict(dataclasses.replace(cfg, seed=0, run_dir=None)), sort_keys=True)
         sets.setdefault(f"{shared}|{ckpt.name if ckpt else ''}", []).append(key)
-    return [keys[i:i + chunk] for keys in sets.values() for i in range(0, len(keys), chunk)]
+    jobs = []
+    for keys in sets.values():
+        size = min(chunk, len(keys))
+        if size > 1:
+            cfg = specs[keys[0]].config
+            limit = group_size if isinstance(group_size, int) else (group_size or measured_group_size)(cfg)
+            size = max(1, min(size, limit))
+            if record is not None:
+                record[f"{cfg.task} {cfg.algo} ({len(keys)} seeds)"] = size
+        jobs += [keys[i:i + size] for i in range(0, len(keys), size)]
+    return jobs
+
+
+def measured_group_size(cfg: Any) -> int:
+    """`cuprl.training.group.best_group_size` for cfg's task (its spaces read from one env)."""
+    from cuprl.training.group import best_group_size
+
+    spec = _spec_of(cfg.task)
+    return best_group_size(cfg, spec.observation_dim, spec.action_dim)[0] if spec else 1
+
+
+_SPECS: dict[str, Any] = {}
+
+
+def _spec_of(task: str) -> Any:
+    from cuprl.envs.factory import EnvSpec, make_env
+
+    if task not in _SPECS:
+        env = make_env(task, 0)
+        _SPECS[task] = EnvSpec.of(task, env)
+        env.close()
+    return _SPECS[task]

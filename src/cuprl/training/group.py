@@ -4,9 +4,10 @@
 `Trainer` of its own (cuprl.training.loop): env copies, replay buffer, action generator, evaluation,
 metrics.csv, TensorBoard, checkpoints, exported policy, config.json, in its own run directory, as if it
 had been trained alone. What they share is one stacked learner (cuprl.learners.grouped): per iteration,
-one batched forward chooses every run's actions, the sources are queried once for all runs' states, and
-one update steps every run's networks. The runs move in lockstep (same schedule: warm-up, evaluations,
-checkpoints).
+one batched forward chooses every run's actions and one update steps every run's networks (the sources
+are queried run by run: see GroupCUP.source_outputs). The runs move in lockstep (same schedule: warm-up,
+evaluations, checkpoints). How many seeds to stack is measured per machine (`best_group_size`): where the
+update is bound by arithmetic, stacking gains nothing.
 
 A run's checkpoint holds only its own slice of the learner, so `cuprl train --resume` continues any run
 directory of a group alone, and a group resumes runs trained alone. `--seed N` is the group of one.
@@ -18,6 +19,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -27,7 +30,7 @@ import torch
 from cuprl.config import TrainConfig
 from cuprl.envs.factory import EnvSpec
 from cuprl.errors import CuprlError
-from cuprl.learners.grouped import GroupSAC, build_group
+from cuprl.learners.grouped import GroupCUP, GroupSAC, build_group
 from cuprl.sources.base import SourcePolicy, limit_source_means
 from cuprl.training.loop import Trainer
 from cuprl.training.rundir import default_run_dir, hold_run_dir
@@ -261,3 +264,69 @@ def train_group(
         if on_start is not None:
             on_start(trainer)
         return trainer.run(on_progress)
+
+
+PROBE_SIZES = (1, 2, 3, 4, 6, 8, 12)
+PROBE_MARGIN = 1.1
+"""a larger group must be this much faster per run than the best smaller one to be chosen (timing noise)"""
+
+
+@functools.lru_cache(maxsize=16)
+def _probe(algo: str, device: str, obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch: int,
+           num_sources: int, sac_precision: str, score_precision: str, max_size: int) -> tuple[int, dict[int, float]]:
+    from cuprl.config import CUPConfig, SACConfig
+
+    sac = SACConfig(hidden=hidden, batch_size=batch, precision=sac_precision)
+    cup = CUPConfig(kl_start=0, score_precision=score_precision)
+    gen = torch.Generator().manual_seed(0)
+    seconds: dict[int, float] = {}
+    for size in (s for s in PROBE_SIZES if s <= max_size):
+        seeds = list(range(size))
+        if algo == "cup":
+            learner: GroupSAC = GroupCUP(seeds, obs_dim, act_dim, sac, cup, [_ProbeSource(act_dim)] * num_sources,
+                                         device)
+        else:
+            learner = GroupSAC(seeds, obs_dim, act_dim, sac, device)
+        shapes = {"obs": (obs_dim,), "action": (act_dim,), "reward": (), "next_obs": (obs_dim,), "terminated": (),
+                  **learner.extra_fields()}
+        b = {k: torch.randn(size, batch, *s, generator=gen).to(device) for k, s in shapes.items()}
+        b["terminated"].zero_()
+        learner.update(b)  # warm-up
+        seconds[size] = min(_time_update(learner, b) for _ in range(3)) / size  # per run-update
+    chosen = 1
+    for size in sorted(seconds):
+        if seconds[size] * PROBE_MARGIN <= seconds[chosen]:
+            chosen = size
+    return chosen, seconds
+
+
+def _time_update(learner: GroupSAC, batch: dict[str, torch.Tensor]) -> float:
+    t = time.perf_counter()
+    learner.update(batch)
+    return time.perf_counter() - t
+
+
+class _ProbeSource:
+    """Stands in for the sources in the probe (only their stored outputs enter an update)."""
+
+    name = "probe"
+
+    def __init__(self, act_dim: int):
+        self.act_dim = act_dim
+
+
+def best_group_size(cfg: TrainConfig, obs_dim: int, act_dim: int, max_size: int = max(PROBE_SIZES)
+                    ) -> tuple[int, dict[int, float]]:
+    """How many seeds of `cfg` to stack in one process on this machine: the group size with the most
+    run-updates per second, timed on the run's own shapes (a few updates per size, cached per process), and
+    the seconds per run-update of each size. Stacking pays the per-operation overhead once, but where the
+    update is already bound by arithmetic or cache (measured on an AVX2 CPU:
+    benchmarks/results/group_speed/) a larger group is no faster per run, and one run per process is kept."""
+    from cuprl.precision import resolve_precision
+
+    if cfg.algo not in GROUPED_ALGOS:
+        return 1, {}
+    resolved, _ = resolve_precision(cfg, obs_dim, act_dim)
+    with torch.random.fork_rng(devices=[]):
+        return _probe(cfg.algo, cfg.device, obs_dim, act_dim, tuple(cfg.sac.hidden), cfg.sac.batch_size,
+                      len(cfg.source_specs()), resolved.sac.precision, resolved.cup.score_precision, max_size)
