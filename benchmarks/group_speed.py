@@ -127,7 +127,7 @@ import json, time, torch
 torch.set_num_threads(1)
 from cuprl.cli.train_cmd import parse_group
 from cuprl.training import group as G
-cfgs = parse_group({command(algo, list(range(size)), work / 'profile', steps, random_steps)[4:]!r})
+cfgs = parse_group({command(algo, list(range(size)), work / f'profile-{algo}', steps, random_steps)[4:]!r})
 t = {{"collect": 0.0, "train": 0.0, "env_step": 0.0}}
 orig_collect, orig_train = G.GroupTrainer.collect, G.GroupTrainer.train
 from cuprl.envs import pool as P
@@ -149,8 +149,8 @@ print(json.dumps({{"wall_s": wall, **t}}))
     t = json.loads(out.stdout.strip().splitlines()[-1])
     wall = t["wall_s"]
     return {"algo": algo, "size": size, "wall_s": round(wall, 2),
-            "env_step_share": round(t["env_step"] / wall, 3),
-            "inference_and_buffer_share": round((t["collect"] - t["env_step"]) / wall, 3),
+            "env_step_share (training and evaluation envs)": round(t["env_step"] / wall, 3),
+            "collection_other_than_env_steps_share": round(max(t["collect"] - t["env_step"], 0.0) / wall, 3),
             "update_share": round(t["train"] / wall, 3),
             "rest_share (start-up, evaluation, checkpoints)": round(1 - (t["collect"] + t["train"]) / wall, 3)}
 

@@ -85,14 +85,16 @@ SAC_STEPS_PER_S = {("cpu", "fp32"): 150.0, ("paper", "fp32"): 21.0, ("paper", "b
 COST_VS_SAC = {m.name: m.cost_vs_sac for m in METHODS.values()}
 
 
-# env steps per second per core of S seeds trained in one process, relative to one run per process (SAC and CUP
-# at the cpu preset, whole processes side by side: benchmarks/results/group_speed/); sizes between use the
-# largest measured size below them
-GROUP_SPEEDUP = {1: 1.0}
+# run-updates per second of S seeds stacked in one process relative to one run per process, at the cpu preset
+# on a 2-core AMD EPYC (AVX2; benchmarks/results/group_speed/, the stacked update alone); sizes between use the
+# largest measured size below them. Not measured on the AMX Xeon the rates above come from.
+GROUP_SPEEDUP = {"sac": {1: 1.0, 2: 1.40, 3: 1.34, 4: 1.14, 6: 1.17, 8: 1.38, 12: 1.49},
+                 "cup": {1: 1.0, 2: 1.06, 3: 1.06, 4: 1.04, 6: 1.07, 8: 1.09, 12: 1.12}}
 
 
-def group_speedup(size: int) -> float:
-    return GROUP_SPEEDUP[max(s for s in GROUP_SPEEDUP if s <= max(size, 1))]
+def group_speedup(algo: str, size: int) -> float:
+    table = GROUP_SPEEDUP.get(algo, {1: 1.0})
+    return table[max(s for s in table if s <= max(size, 1))]
 
 
 def estimate_line(planned, workers: int | None) -> str:
@@ -121,7 +123,7 @@ def estimate_line(planned, workers: int | None) -> str:
             precision = c.sac.precision.replace("auto", "fp32")  # the rates were measured in fp32 and bf16
             rate = SAC_STEPS_PER_S.get((c.preset, precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
             job_seconds += max(c.steps - done, 0) / rate
-        seconds += job_seconds / group_speedup(len(job))
+        seconds += job_seconds / group_speedup(todo[job[0]].config.algo, len(job))
     hours = seconds / 3600
     at_once = min(cores, len(jobs))
     return (f"estimated time: ~{hours:.1f} core-hours for {len(todo)} run(s) in {len(jobs)} process(es), "

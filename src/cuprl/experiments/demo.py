@@ -38,7 +38,8 @@ class DemoConfig:
     target: str = DEFAULT_TARGET
     sources: tuple[str, ...] = DEFAULT_SOURCES
     steps: int = 37_500
-    """37.5k: 20 min on an idle 2-core CPU (40k took 19:59-20:02, benchmarks/results/demo_hammer_40k/)"""
+    """37.5k: 19 min on an idle 2-core Xeon with AMX (40k took 19:59-20:02, benchmarks/results/demo_hammer_40k/);
+    44 min on a 2-core AVX2 AMD EPYC, where CUP scores in fp32 (benchmarks/results/demo_amd/)"""
     seeds: int = 3
     seed_start: int = 0
     preset: str = "cpu"
