@@ -36,7 +36,7 @@ def test_runs_differing_only_in_seed_share_a_job(tmp_path):
     assert [len(j) for j in pack_jobs(six, list(six), workers=2, group_size=12)] == [3, 3]
     # and never more per process than this machine runs fastest
     assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=2)] == [2, 2, 2]
-    assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=lambda cfg: 1)] == [1] * 6
+    assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=lambda cfg, most: 1)] == [1] * 6
     assert record == {"cuprl/PointGoal-v0 cup (3 seeds)": 3, "cuprl/PointGoal-v0 sac (3 seeds)": 3}
 
 

@@ -101,13 +101,14 @@ def _term_as_interrupt():
 
 
 def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
-              group_size: int | Callable[[Any], int] | None = None, record: dict | None = None) -> list[list[str]]:
+              group_size: int | Callable[[Any, int], int] | None = None, record: dict | None = None) -> list[list[str]]:
     """The runs `todo` as jobs: runs whose configs differ only in seed (and run directory), of a method
     with a stacked learner, and whose checkpoints are at the same step, train together in one process
     (cuprl.training.group); every other run is a job of its own. A set of such runs is cut into jobs of
     at most ceil(runs / workers), so that every core gets work, and at most `group_size` (a number, or a
-    function of the config; default: `measured_group_size`, what this machine runs fastest). Jobs keep
-    the order of their first run. `record` (a dict) receives, per config set, the size used and why."""
+    function of the config and the largest size worth timing; default: `measured_group_size`, what this
+    machine runs fastest). Jobs keep the order of their first run. `record` (a dict) receives, per config
+    set, the size used."""
     import dataclasses
     import json
     import math
@@ -132,7 +133,7 @@ def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
         size = min(chunk, len(keys))
         if size > 1:
             cfg = specs[keys[0]].config
-            limit = group_size if isinstance(group_size, int) else (group_size or measured_group_size)(cfg)
+            limit = group_size if isinstance(group_size, int) else (group_size or measured_group_size)(cfg, size)
             size = max(1, min(size, limit))
             if record is not None:
                 record[f"{cfg.task} {cfg.algo} ({len(keys)} seeds)"] = size
@@ -140,12 +141,13 @@ def pack_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
     return jobs
 
 
-def measured_group_size(cfg: Any) -> int:
-    """`cuprl.training.group.best_group_size` for cfg's task (its spaces read from one env)."""
+def measured_group_size(cfg: Any, max_size: int = 12) -> int:
+    """`cuprl.training.group.best_group_size` for cfg's task (its spaces read from one env), timing sizes up
+    to `max_size` only."""
     from cuprl.training.group import best_group_size
 
     spec = _spec_of(cfg.task)
-    return best_group_size(cfg, spec.observation_dim, spec.action_dim)[0] if spec else 1
+    return best_group_size(cfg, spec.observation_dim, spec.action_dim, max_size)[0] if spec else 1
 
 
 _SPECS: dict[str, Any] = {}
