@@ -134,7 +134,8 @@ class GroupTrainer:
         self._seeds = [c.seed for c in cfgs]
         for run, cfg in enumerate(cfgs):
             try:
-                self.members.append(_Member(cfg, sources, self, run))
+                # the configs share their source specs: the first run loads them, the others reuse its objects
+                self.members.append(_Member(cfg, sources if run == 0 else self.members[0].sources, self, run))
             except CuprlError as e:
                 raise CuprlError(self._named(run, e)) from None
         if self.pending_states:
