@@ -3,10 +3,13 @@
 
     python benchmarks/learning_test_seeds.py sac OUT 0,1,2,3,4,5,6,7
     python benchmarks/learning_test_seeds.py cup-useful OUT 0,1,2,3,4,5,6,7
+    python benchmarks/learning_test_seeds.py cup-useful OUT 0,1,2,3 '{"beta1": 0.0}'   # CUP options changed
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -28,12 +31,15 @@ def main() -> None:
     kind, root, seeds = sys.argv[1], sys.argv[2], [int(s) for s in sys.argv[3].split(",")]
     algo, sources = {"sac": ("sac", None), "cup-useful": ("cup", [GoToGoalSource()]),
                      "cup-random": ("cup", [RandomSource(4, 2, seed=1), RandomSource(4, 2, seed=2)])}[kind]
+    cup = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
     cfgs = [_cfg("cuprl/PointGoalSparse-v0", algo, s, 5000, f"{root}/{kind}-{s}") for s in seeds]
+    cfgs = [dataclasses.replace(c, cup=dataclasses.replace(c.cup, **cup)) for c in cfgs]
     t = time.time()
     GroupTrainer(cfgs, sources).run()
     curves = np.array([[r["eval/success_rate"] for r in read_metrics(c.run_dir)] for c in cfgs])
     print(kind, "per-seed AUC", curves.mean(1).round(2).tolist(), "mean", curves.mean().round(3),
           "final", curves[:, -1].mean().round(2), f"{time.time() - t:.0f}s", flush=True)
+    print("  mean curve", curves.mean(0).round(3).tolist(), f"cup options {cup}" if cup else "", flush=True)
 
 
 if __name__ == "__main__":

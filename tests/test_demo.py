@@ -13,8 +13,9 @@ from cuprl.cli.main import main
 from cuprl.experiments.verdict import Comparison, compare, success_auc
 from cuprl.training.rundir import read_metrics
 
-ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", "400",
-        "--eval-every", "200", "--eval-episodes", "1", "--seeds", "2"]
+STEPS = 200  # two evaluations; the random phase is clamped to 50 steps and the KL term starts at 100
+ARGS = ["demo", "--target", "push-wall-v3", "--sources", "scripted:reach-v3,scripted:push-v3", "--steps", str(STEPS),
+        "--eval-every", str(STEPS // 2), "--eval-episodes", "1", "--seeds", "2"]
 VIDEO_SIZE = 48  # offscreen rendering is software here: ~0.03 s a frame at 48 px, 126 frames
 
 
@@ -38,15 +39,15 @@ def test_demo_tiny_budget_writes_the_report_and_verdict(tmp_path):
         for seed in (0, 1):
             assert (out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}" / "policy.safetensors").exists()
     saved = json.loads((out / "demo.json").read_text())
-    # the verdict against one recomputed from the runs' own metrics.csv: AUC = mean eval success up to 400 steps
+    # the verdict against one recomputed from the runs' own metrics.csv: AUC = mean eval success up to STEPS
     cmp = saved["comparison"]
-    assert cmp["up_to"] == 400 and (cmp["ref"], cmp["other"]) == ("CUP", "SAC")
+    assert cmp["up_to"] == STEPS and (cmp["ref"], cmp["other"]) == ("CUP", "SAC")
     auc = {algo: [float(np.mean([row["eval/success_rate"] for row in read_metrics(
-        out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}") if row["step"] <= 400])) for seed in (0, 1)]
+        out / "runs" / "demo" / "push-wall-v3" / algo / f"s{seed}") if row["step"] <= STEPS])) for seed in (0, 1)]
         for algo in ("cup", "sac")}
     assert cmp["ref_auc"] == pytest.approx(auc["cup"], abs=1e-12)
     assert cmp["other_auc"] == pytest.approx(auc["sac"], abs=1e-12)
-    assert cmp["verdict"] == compare("push-wall-v3", "CUP", "SAC", auc["cup"], auc["sac"], 400).verdict
+    assert cmp["verdict"] == compare("push-wall-v3", "CUP", "SAC", auc["cup"], auc["sac"], STEPS).verdict
     assert cmp["sentence"] in report and "CUP" in r.stderr
     # a second call (in this process: the first one tested the command itself) finds every run finished,
     # rebuilds the report and keeps the first call's wall time

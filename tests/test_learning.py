@@ -1,15 +1,18 @@
-"""Learning tests on the PointGoal toy task (fixed seeds; about a minute each on one core).
+"""Learning tests on the PointGoal toy task (fixed seeds; about 20-30 s per arm on one core).
 
 SAC must solve the dense task; on the sparse-reward task CUP with a useful source must learn
 clearly faster than SAC, and CUP with only random sources must not fall clearly behind SAC.
 Runs are deterministic for a given machine, so these are regression tests of learning itself.
-The four seeds of each arm train in one process (cuprl.training.group), which costs about what two
-seeds alone did.
+The four seeds of each arm train in one process (cuprl.training.group); at these sizes the update
+is per-operation overhead, so four seeds cost about what three do.
 
-The sparse-task margins were set from 8 seeds of each arm (seeds 0-7, benchmarks/results/learning_test_budget/
-seeds8.txt): CUP reached success 1.0 at 5k steps on all 8, SAC on 3 of 8 (mean 0.81; 0.88 on seeds 0-3 and 0.75
-on 4-7), and over the last three evaluations CUP led by +0.10 (seeds 0-3: +0.11). A broken KL term leaves CUP
-at SAC's level, which these margins refuse.
+The sparse-task margins were set from 8 seeds of each arm (seeds 0-7,
+benchmarks/results/learning_test_budget/seeds8_three_arms.txt): CUP with the useful source reached success
+1.0 at 5k steps on all 8, SAC on 3 of 8 (mean 0.81), and over the last three evaluations CUP led by +0.12
+(seeds 0-3 and 4-7: +0.12 each). CUP with two random sources: area under the success curve 0.385 vs SAC's
+0.43 over the 8 seeds (seeds 0-3: -0.115, seeds 4-7: +0.025), against a margin of -0.2. A broken KL
+term leaves CUP at SAC's level, which the useful-source margins refuse; sources that drag the policy
+away leave CUP far below SAC, which the random-source margin refuses.
 """
 
 import functools
@@ -25,7 +28,7 @@ from cuprl.training.loop import train
 from cuprl.training.rundir import read_metrics
 
 pytestmark = pytest.mark.slow
-SEEDS = (0, 1, 2, 3)
+SEEDS = (0, 1, 2, 3)  # seeds 4-7 pass too (the docstring's second group)
 
 
 def _cfg(task, algo, seed, steps, run_dir):
@@ -71,4 +74,6 @@ def test_cup_with_useful_source_learns_faster_than_sac(root):
 @pytest.mark.xdist_group("point-goal-sparse")
 def test_cup_with_random_sources_stays_close_to_sac(root):
     cup, sac = _success_curves("cup-random", root).mean(0), _success_curves("sac", root).mean(0)
-    assert cup[-2:].mean() >= sac[-2:].mean() - 0.2, (cup.round(2), sac.round(2))
+    # the area under the curve, not the last evaluations: per seed it varies half as much (SD 0.17 vs 0.33
+    # over seeds 0-7), so four seeds can tell "not clearly behind" from noise
+    assert cup.mean() >= sac.mean() - 0.2, (cup.round(2), sac.round(2))

@@ -31,6 +31,7 @@ from cuprl.policies.export import save_policy
 from cuprl.precision import resolve_precision
 from cuprl.registry import method
 from cuprl.sources.base import SourcePolicy, check_source_outputs, source_output_problem
+from cuprl.training.allocator import keep_freed_memory
 from cuprl.training.evaluate import Evaluator
 from cuprl.training.rundir import (
     MetricsCSV,
@@ -144,6 +145,7 @@ class RunSkeleton:
         self._saved_config = prepare_run_dir(cfg, self.run_dir, self.resume_slack())
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
+        self.allocator_record = keep_freed_memory()  # where tensors live, never what is computed
         random.seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
         torch.manual_seed(cfg.seed)
@@ -192,6 +194,7 @@ class RunSkeleton:
             "resumed_from_step": self.step,
             "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
             "precision": self.precision_record,
+            "allocator": self.allocator_record,
         })
 
     # ----- callbacks a trainer fills in ---------------------------------------------------------------
