@@ -173,6 +173,23 @@ def test_runs_do_not_leak_into_each_other():
     assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
 
 
+@pytest.mark.parametrize("chunk_bytes", [1, 2 * 2 * 24 * 16 * 4, 1 << 30])  # 1 run, 2 runs, all
+def test_the_scoring_pass_in_run_chunks_equals_all_runs_at_once(monkeypatch, chunk_bytes):
+    """StackedQ.evaluate cuts the runs into cache-sized chunks: the same bits as every run at once and as
+    `forward`, and each run's slice the same as that seed's network alone."""
+    from cuprl.policies import stacked
+
+    gens = lambda: [torch.Generator().manual_seed(s) for s in range(5)]  # noqa: E731
+    q = stacked.StackedQ(5, 3, 2, (16,), gens())
+    obs, act = torch.randn(5, 2, 4, 3, 3), torch.randn(5, 2, 4, 3, 2)  # (runs, samples, batch, candidates, .)
+    whole = q(obs, act).detach()
+    monkeypatch.setattr(stacked, "CHUNK_BYTES", chunk_bytes)
+    chunked = q.evaluate(obs, act)
+    assert chunked.shape == (5, 2, 2, 4, 3) and torch.equal(chunked, whole)
+    alone = stacked.StackedQ(1, 3, 2, (16,), gens()[2:3]).evaluate(obs[2:3], act[2:3])
+    assert torch.equal(alone[0], chunked[2])
+
+
 def test_bad_groups_and_seed_lists_are_refused(tmp_path):
     cfg = _cfg(tmp_path)
     with pytest.raises(CuprlError, match="differ only in --seed"):

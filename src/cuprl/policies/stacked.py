@@ -22,6 +22,9 @@ from torch import nn
 
 from cuprl.policies.networks import TanhGaussianActor, sample_tanh_gaussian
 
+CHUNK_BYTES = 8 << 20
+"""the widest hidden activation `StackedQ.evaluate` computes at once (runs are chunked to stay within it)"""
+
 
 class StackedLinear(nn.Module):
     """`members` = (R,) or (R, heads) independent linear layers: (prod(members), B, in) -> (.., B, out)."""
@@ -119,11 +122,24 @@ class StackedQ(nn.Module):
     @torch.no_grad()
     def evaluate(self, obs: torch.Tensor, action: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """`forward` without autograd in `dtype` (CUP's forward-only scoring pass; `QEnsemble.evaluate`'s
-        rules: weights cast once per call, ReLUs in place, float32 out). fp32 gives `forward`'s values."""
+        rules: weights cast once per call, ReLUs in place, float32 out). fp32 gives `forward`'s values.
+
+        The runs go through in chunks whose widest activation stays within `CHUNK_BYTES`: at Meta-World's
+        scoring shape a run's hidden activations are 6 MiB, and six runs at once (38 MiB) spill out of a
+        32 MiB L3, which made the pass memory-bound (22 instead of 78 GFLOP/s for its first layer on an AMD
+        EPYC, benchmarks/results/roofline/). Each run's slice is computed by the same kernel either way, so
+        chunking changes no bit (as a group's run equals the seed alone)."""
         x, batch_shape = self._inputs(obs, action, dtype)
-        for i, layer in enumerate(self.layers):
-            w, b = layer.flat(dtype)
-            x = torch.baddbmm(b, x, w)
-            if i < len(self.layers) - 1:
-                x = x.relu_()
-        return x.float().reshape(self.runs, self.heads, *batch_shape)
+        weights = [layer.flat(dtype) for layer in self.layers]
+        widest = x.shape[1] * max(w.shape[-1] for w, _ in weights) * x.element_size() * self.heads
+        per_chunk = self.heads * max(1, min(self.runs, CHUNK_BYTES // max(1, widest)))
+        outs = []
+        for start in range(0, x.shape[0], per_chunk):
+            h = x[start:start + per_chunk]
+            for i, (w, b) in enumerate(weights):
+                h = torch.baddbmm(b[start:start + per_chunk], h, w[start:start + per_chunk])
+                if i < len(weights) - 1:
+                    h = h.relu_()
+            outs.append(h)
+        out = outs[0] if len(outs) == 1 else torch.cat(outs)
+        return out.float().reshape(self.runs, self.heads, *batch_shape)
