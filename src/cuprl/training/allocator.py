@@ -4,7 +4,7 @@ Every update allocates and frees the same intermediate tensors (activations, gra
 pass's (runs x heads, rows, hidden) blocks), thousands of times. With glibc's defaults, a freed block
 above the mmap threshold goes back to the kernel and a free top of the heap is trimmed, so the next
 update's tensor of the same size page-faults its memory in again: on the learning tests' small
-networks 2.3 M page faults in 3,000 env steps and about a fifth of the CPU time
+networks 2.3 M page faults in 3,000 env steps and 15% of the CPU time
 (benchmarks/results/allocator/). Raising the mmap threshold to 32 MiB and the trim threshold to
 512 MiB keeps those blocks in the heap. It changes where tensors live, never what is computed:
 metrics.csv and the policy are bit for bit the same (tests/test_allocator.py). The price is that a
