@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_checks import refused
 
 from cuprl.cli.main import main
 from cuprl.config import SACConfig, TrainConfig
@@ -48,16 +49,6 @@ def snapshot(d: Path) -> dict[str, str] | None:
         return None
     return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
             for p in sorted(d.rglob("*"))}
-
-
-def refused(argv: list[str], capsys, *expected: str) -> str:
-    rc = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "Traceback" not in err and err.count("\n") == 0 and err.startswith("cuprl: error: "), err
-    for e in expected:
-        assert e in err, err
-    return err
 
 
 # (extra argv for a fresh run, text the one-line message must contain)

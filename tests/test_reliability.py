@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from cli_checks import refused
 from safetensors.torch import load_file, save_file
 
 from cuprl.cli.main import main
@@ -45,17 +46,6 @@ def tiny(run_dir, **kw) -> TrainConfig:
                 eval_episodes=1, buffer_size=1000, progress=False, sac=SACConfig(hidden=(16, 16), batch_size=32))
     base.update(kw)
     return TrainConfig(**base)
-
-
-def refused(argv: list[str], capsys, *expected: str) -> str:
-    """`cuprl ARGV` exits 2 with exactly one stderr line, the error, containing each of `expected`."""
-    rc = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "Traceback" not in err and err.count("\n") == 0 and err.startswith("cuprl: error: "), err
-    for e in expected:
-        assert e in err, err
-    return err
 
 
 def _cli(*argv: str, cwd: Path, **kw) -> subprocess.Popen:
