@@ -11,7 +11,6 @@ the final policies are the same bytes.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -22,8 +21,9 @@ import sys
 import time
 from pathlib import Path
 
+from cuprl.training.rundir import reproducible_metrics
+
 ROOT = Path(__file__).resolve().parents[1]
-TIMING = ("time_s", "steps_per_s")
 
 # the learning tests' sparse comparison, CUP with two random sources, 4 seeds stacked (tests/test_learning.py)
 LEARNING_ARM = """
@@ -65,8 +65,7 @@ def run_once(args: list[str], run_dir: Path, keep: bool) -> dict:
 def fingerprint(run_dir: Path) -> list:
     out = []
     for m in sorted(run_dir.rglob("metrics.csv")):
-        with m.open() as f:
-            out.append([{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)])
+        out.append(reproducible_metrics(m.parent))
         out.append((m.parent / "policy.safetensors").read_bytes().hex())
     return out
 

@@ -13,8 +13,6 @@ both ways included).
 from __future__ import annotations
 
 import argparse
-import csv
-import hashlib
 import json
 import platform
 import resource
@@ -22,6 +20,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from cuprl.training.rundir import reproducible_metrics
 
 
 def _cpu_model() -> str:
@@ -42,14 +42,6 @@ def _timed(cmd: list[str], log: Path) -> dict:
     if rc != 0:
         sys.exit(f"{' '.join(cmd)} exited {rc}; see {log}")
     return {"command": cmd, "wall_s": round(wall, 1), "cpu_s": round(cpu, 1)}
-
-
-TIMING = ("time_s", "steps_per_s")  # wall-clock columns: differ between any two runs
-
-
-def _rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
 
 
 def main() -> None:
@@ -77,17 +69,14 @@ def main() -> None:
                             args.out / f"alone_s{s}.log"))
     per_seed = {}
     for s in args.seeds:
-        g, a = args.out / "grouped" / f"s{s}" / "metrics.csv", args.out / "alone" / f"s{s}" / "metrics.csv"
-        rg, ra = _rows(g), _rows(a)
+        g, a = args.out / "grouped" / f"s{s}", args.out / "alone" / f"s{s}"
+        rg, ra = reproducible_metrics(g), reproducible_metrics(a)
         differing = [i for i, (x, y) in enumerate(zip(rg, ra, strict=False)) if x != y]
         per_seed[s] = {
             "equal_but_timing": rg == ra,
             "rows": [len(rg), len(ra)],
             "first_differing_row": differing[0] if differing else None,
-            "policy_sha256_equal": all(
-                hashlib.sha256((args.out / d / "policy.safetensors").read_bytes()).hexdigest()
-                == hashlib.sha256((args.out / "alone" / f"s{s}" / "policy.safetensors").read_bytes()).hexdigest()
-                for d in [f"grouped/s{s}"]),
+            "policy_sha256_equal": (g / "policy.safetensors").read_bytes() == (a / "policy.safetensors").read_bytes(),
             "final_eval": {k: ra[-1].get(k) for k in ("step", "eval/success_rate", "eval/return")},
         }
     result = {

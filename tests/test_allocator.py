@@ -10,9 +10,8 @@ import pytest
 
 from cuprl.cli.main import main
 from cuprl.training.allocator import keep_freed_memory
-from cuprl.training.rundir import read_metrics
+from cuprl.training.rundir import read_metrics, reproducible_metrics
 
-TIMING = {"time_s", "steps_per_s"}
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 
@@ -20,10 +19,6 @@ def _args(run_dir):
     return ["--task", "cuprl/PointGoal-v0", "--steps", "500", "--seed", "5", "--run-dir", str(run_dir),
             "--random-steps", "200", "--eval-every", "250", "--eval-episodes", "2", "--sac.hidden", "32", "32",
             "--sac.batch-size", "64", "--buffer-size", "5000", "--no-progress"]
-
-
-def _without_timing(run_dir):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run_dir)]
 
 
 def test_the_record_says_what_was_done_and_is_applied_once():
@@ -46,5 +41,5 @@ def test_a_run_with_the_setting_equals_one_without_it_bit_for_bit(tmp_path):
     assert json.loads((on / "config.json").read_text())["allocator"].startswith("glibc mallopt")
     assert json.loads((off / "config.json").read_text())["allocator"] == "glibc defaults (CUPRL_KEEP_FREED_MEMORY=0)"
     assert [r["step"] for r in read_metrics(on)] == [250, 500]
-    assert _without_timing(on) == _without_timing(off)
+    assert reproducible_metrics(on) == reproducible_metrics(off)
     assert (on / "policy.safetensors").read_bytes() == (off / "policy.safetensors").read_bytes()

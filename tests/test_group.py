@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 
 import pytest
@@ -24,8 +23,7 @@ from cuprl.learners.sac import SACLearner
 from cuprl.sources.base import RandomSource
 from cuprl.training.group import GroupTrainer, check_group, group_configs, train_group
 from cuprl.training.loop import train
-
-TIMING = ("time_s", "steps_per_s")
+from cuprl.training.rundir import reproducible_metrics
 
 
 def _cfg(root, algo="cup", **kw) -> TrainConfig:
@@ -35,11 +33,6 @@ def _cfg(root, algo="cup", **kw) -> TrainConfig:
                        sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"),
                        cup=CUPConfig(kl_start=300, score_precision="fp32", preview_every=10))
     return dataclasses.replace(base, **kw)
-
-
-def _rows(run_dir) -> list[dict[str, str]]:
-    with open(f"{run_dir}/metrics.csv") as f:
-        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
 
 
 def _bytes(path) -> bytes:
@@ -64,9 +57,10 @@ def test_a_run_in_a_group_equals_the_seed_alone(group_of_three, tmp_path, algo):
         train_group(group_configs(_cfg(grouped, algo), [0, 1, 2], str(grouped)))
     alone = tmp_path / "alone"
     train(_cfg(alone, algo, seed=1))
-    assert _rows(grouped / "s1") == _rows(alone)  # every logged value, every evaluation
+    assert reproducible_metrics(grouped / "s1") == reproducible_metrics(alone)  # every logged value, every evaluation
     assert _bytes(grouped / "s1" / "policy.safetensors") == _bytes(alone / "policy.safetensors")
-    assert _rows(grouped / "s0") != _rows(grouped / "s1")  # the runs do differ (their own seeds)
+    # the runs do differ (their own seeds)
+    assert reproducible_metrics(grouped / "s0") != reproducible_metrics(grouped / "s1")
 
 
 def test_resume_across_group_sizes(group_of_three, tmp_path):
@@ -74,13 +68,13 @@ def test_resume_across_group_sizes(group_of_three, tmp_path):
     short = tmp_path / "short"
     train_group(group_configs(_cfg(short, steps=400), [0, 1, 2], str(short)))
     train(_cfg(short / "s1", seed=1, steps=600, resume=True))
-    assert _rows(short / "s1") == _rows(group_of_three / "s1")
+    assert reproducible_metrics(short / "s1") == reproducible_metrics(group_of_three / "s1")
     # and runs trained alone resume together as a group
     alone = tmp_path / "alone"
     for s in (0, 2):
         train(_cfg(alone / f"s{s}", seed=s, steps=400))
     train_group([_cfg(alone / f"s{s}", seed=s, steps=600, resume=True) for s in (0, 2)])
-    assert _rows(alone / "s2") == _rows(group_of_three / "s2")
+    assert reproducible_metrics(alone / "s2") == reproducible_metrics(group_of_three / "s2")
 
 
 def test_a_non_finite_loss_names_the_seed_and_keeps_every_checkpoint(tmp_path):

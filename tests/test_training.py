@@ -10,9 +10,7 @@ import pytest
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.errors import CuprlError
 from cuprl.training.loop import train
-from cuprl.training.rundir import latest_checkpoint, read_metrics
-
-TIMING = {"time_s", "steps_per_s"}
+from cuprl.training.rundir import latest_checkpoint, read_metrics, reproducible_metrics
 
 
 def tiny(run_dir, **kw) -> TrainConfig:
@@ -22,10 +20,6 @@ def tiny(run_dir, **kw) -> TrainConfig:
     )
     base.update(kw)
     return TrainConfig(**base)
-
-
-def _metrics_without_timing(run_dir):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run_dir)]
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +47,7 @@ def test_run_directory_contract(tiny_run):
 
 def test_same_seed_same_metrics(tiny_run, tmp_path):
     train(tiny(tmp_path / "b"))
-    assert _metrics_without_timing(tiny_run) == _metrics_without_timing(tmp_path / "b")
+    assert reproducible_metrics(tiny_run) == reproducible_metrics(tmp_path / "b")
 
 
 def test_resume_equals_uninterrupted_run(tmp_path):
@@ -62,8 +56,8 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     train(tiny(tmp_path / "split", eval_every=725, steps=725))
     summary = train(tiny(tmp_path / "split", eval_every=725, steps=1450, resume=True))
     assert summary["step"] == 1450
-    full, split = _metrics_without_timing(tmp_path / "full"), _metrics_without_timing(tmp_path / "split")
-    assert [r["step"] for r in split] == [725, 1450]
+    full, split = reproducible_metrics(tmp_path / "full"), reproducible_metrics(tmp_path / "split")
+    assert [int(r["step"]) for r in split] == [725, 1450]
     assert full == split
 
 

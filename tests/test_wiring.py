@@ -32,7 +32,7 @@ from cuprl.learners.cup import CUPLearner
 from cuprl.learners.sac import SACLearner
 from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import Trainer
-from cuprl.training.rundir import read_metrics
+from cuprl.training.rundir import WALL_CLOCK_COLUMNS, read_metrics
 
 TOL = dict(rtol=1e-5, atol=1e-6)
 
@@ -313,7 +313,6 @@ def test_guided_exploration_half_picks_rows_by_one_uniform_each():
 
 # ----- CUP: the preview before kl_start changes nothing ------------------------------------------------
 SELECTION = ("cup/select/", "cup/ea", "cup/weight")
-TIMING = ("time_s", "steps_per_s")
 
 
 def preview_run(run_dir, every: int, grouped: bool) -> tuple[list[dict[str, float]], dict]:
@@ -336,7 +335,8 @@ def test_the_preview_leaves_training_unchanged(tmp_path, grouped):
     assert 0.0 < rows_on[-1]["cup/select/lin"] < 1.0  # the preview did score (both candidates were chosen)
 
     def training(rows):
-        return [{k: v for k, v in r.items() if not k.startswith(SELECTION) and k not in TIMING} for r in rows]
+        skip = lambda k: k.startswith(SELECTION) or k in WALL_CLOCK_COLUMNS  # noqa: E731
+        return [{k: v for k, v in r.items() if not skip(k)} for r in rows]
 
     assert training(rows_on) == training(rows_off)
     for name in ("actor", "critic", "critic_target"):

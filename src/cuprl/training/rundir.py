@@ -136,6 +136,18 @@ def read_metrics_file(path: Path) -> list[dict[str, float]]:
 
 
 # ----- checkpoints --------------------------------------------------------------------------------
+WALL_CLOCK_COLUMNS = ("time_s", "steps_per_s")
+"""metrics.csv's columns that time the run: the only ones in which two runs of one seed on one machine
+may differ (alone or in a group, resumed or not)"""
+
+
+def reproducible_metrics(run_dir: Path) -> list[dict[str, str]]:
+    """metrics.csv's rows as written, less `WALL_CLOCK_COLUMNS`: what must match digit for digit between two
+    runs of one seed on one machine (kept as text, so that empty and NaN cells compare equal too)."""
+    with (Path(run_dir) / "metrics.csv").open(newline="") as f:
+        return [{k: v for k, v in r.items() if k not in WALL_CLOCK_COLUMNS} for r in csv.DictReader(f)]
+
+
 def checkpoint_dir(run_dir: Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
