@@ -133,11 +133,9 @@ class GroupTrainer:
         self.members: list[_Member] = []
         self._seeds = [c.seed for c in cfgs]
         for run, cfg in enumerate(cfgs):
-            try:
+            with self._naming(run):
                 # the configs share their source specs: the first run loads them, the others reuse its objects
                 self.members.append(_Member(cfg, sources if run == 0 else self.members[0].sources, self, run))
-            except CuprlError as e:
-                raise CuprlError(self._named(run, e)) from None
         if self.pending_states:
             if len(self.pending_states) != len(self.members):
                 fresh = [self._seeds[r] for r in range(len(self.members)) if r not in self.pending_states]
@@ -153,8 +151,13 @@ class GroupTrainer:
             except (KeyError, ValueError, RuntimeError) as e:
                 raise CuprlError(f"the runs' checkpoints do not fit this group ({type(e).__name__}: {e})") from None
 
-    def _named(self, run: int, e: Exception) -> str:
-        return f"seed {self._seeds[run]}: {e}" if len(self._seeds) > 1 else str(e)
+    @contextlib.contextmanager
+    def _naming(self, run: int):
+        """A CuprlError raised inside names run `run`'s seed (in a group of more than one)."""
+        try:
+            yield
+        except CuprlError as e:
+            raise CuprlError(f"seed {self._seeds[run]}: {e}" if len(self._seeds) > 1 else str(e)) from None
 
     def view(self, run: int, member: _Member, spec: EnvSpec) -> RunView:
         """Run `run`'s learner; the first call builds the stacked learner of every run (same spec and
@@ -192,19 +195,13 @@ class GroupTrainer:
                 self.check_accumulated()
 
     def check_accumulated(self) -> None:
-        for r, m in enumerate(self.members):
-            try:
-                m.check_accumulated()
-            except CuprlError as e:
-                raise CuprlError(self._named(r, e)) from None
+        self._each(lambda m: m.check_accumulated())
 
     def _each(self, fn: Callable[[_Member], Any]) -> list[Any]:
         out = []
         for r, m in enumerate(self.members):
-            try:
+            with self._naming(r):
                 out.append(fn(m))
-            except CuprlError as e:
-                raise CuprlError(self._named(r, e)) from None
         return out
 
     def run(self, on_progress: ProgressCallbacks = None) -> list[dict[str, Any]]:
