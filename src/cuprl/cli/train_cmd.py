@@ -4,9 +4,12 @@ which the trainer runs before it touches the run directory."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 
 from cuprl.cli.common import parse as parse_args
 from cuprl.config import PRESETS, TrainConfig, from_dict, preset
@@ -138,35 +141,48 @@ def _raise_terminated(signum: int, frame: object) -> None:
     raise Terminated
 
 
+@contextlib.contextmanager
+def _sigterm_raises_terminated() -> Iterator[None]:
+    """While training: SIGTERM raises `Terminated` in the main thread (elsewhere signals cannot be set, and
+    SIGTERM keeps its handler); the previous handler is back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def _warnings_once_started(default: TrainConfig) -> Callable[[object], None]:
+    """The trainers' on_start callback: the config's warnings, printed once every start-up check passed (a
+    refused run prints its error alone)."""
+    from cuprl.validation import config_warnings
+
+    def warn(trainer: object) -> None:
+        for w in config_warnings(getattr(trainer, "cfg", default)):
+            print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
+
+    return warn
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     group = parse_group(argv)  # before the training loop's import: `--help` and parse errors pay for no torch
     if group is not None:
         return main_group(group)
     cfg = parse(argv)
-    import signal
-    import threading
-
     from cuprl.training.loop import train
     from cuprl.training.skeleton import validate_config
-    from cuprl.validation import config_warnings
 
     validate_config(cfg, sources_given=False)
-
-    def warn(trainer: object) -> None:  # once every start-up check passed: a refused run prints its error alone
-        for w in config_warnings(getattr(trainer, "cfg", cfg)):
-            print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
-
-    on_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if on_main_thread else None
     try:
-        summary = train(cfg, on_start=warn)
+        with _sigterm_raises_terminated():
+            summary = train(cfg, on_start=_warnings_once_started(cfg))
     except Terminated:
         print(f"cuprl: {terminated_line(cfg)}", file=sys.stderr, flush=True)
         return 128 + signal.SIGTERM
-    finally:
-        if on_main_thread:
-            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
     from cuprl.training.progress import success_text
 
     shown = success_text(summary.get("success_rate", float("nan")), ", ")
@@ -192,25 +208,16 @@ def terminated_line(cfg: TrainConfig) -> str:
 
 def main_group(cfgs: list[TrainConfig]) -> int:
     """`cuprl train --seeds`: the runs of `cfgs` in one process (cuprl.training.group)."""
-    import signal
-
     from cuprl.training.group import train_group
     from cuprl.training.progress import success_text
-    from cuprl.validation import config_warnings
 
-    def warn(trainer: object) -> None:
-        for w in config_warnings(getattr(trainer, "cfg", cfgs[0])):
-            print(f"cuprl: warning: {w}", file=sys.stderr, flush=True)
-
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        summaries = train_group(cfgs, on_start=warn)
+        with _sigterm_raises_terminated():
+            summaries = train_group(cfgs, on_start=_warnings_once_started(cfgs[0]))
     except Terminated:
         for c in cfgs:
             print(f"cuprl: {terminated_line(c)}", file=sys.stderr, flush=True)
         return 128 + signal.SIGTERM
-    finally:
-        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
     for c, summary in zip(cfgs, summaries, strict=True):
         shown = success_text(summary.get("success_rate", float("nan")), ", ")
         print(f"done: seed {c.seed}, {summary['step']} steps, {shown}return "
