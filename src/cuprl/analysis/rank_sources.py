@@ -34,6 +34,7 @@ import torch
 
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
+from cuprl.learners.cup import TARGET  # the CUP candidate that is the target policy itself
 from cuprl.sources.base import SourcePolicy
 
 if TYPE_CHECKING:
@@ -61,7 +62,6 @@ SAMPLE_TAG = 11
 """derive_seed tag of the sampled-action generator (1-8 are the trainers', cuprl.training.skeleton)"""
 CSV_COLUMNS = ("source", "success_alone", "return_alone", "cup_select", "cup_ea", "success_sampled",
                "return_sampled", "action_distance", "rank_alone", "rank_cup")
-TARGET = "target"  # the CUP candidate that is the target policy itself (cuprl.learners.cup.TARGET)
 
 Log = Callable[[str], None]
 
