@@ -54,6 +54,11 @@ def _cli(*argv: str, cwd: Path, **kw) -> subprocess.Popen:
                             env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
 
 
+def _training_until_stopped(d: Path, cwd: Path) -> subprocess.Popen:
+    """A `cuprl train` in D that would run for long (100k steps), checkpointing every 200: the test stops it."""
+    return _cli("train", *TINY, "--steps", "100000", "--checkpoint-every", "200", "--run-dir", str(d), cwd=cwd)
+
+
 def _wait_for(predicate, proc: subprocess.Popen | None = None, timeout: float = 90.0) -> None:
     t0 = time.monotonic()
     while not predicate():
@@ -269,7 +274,7 @@ def test_the_lock_is_released_after_a_library_run_and_a_refused_start(tmp_path):
 
 def test_a_second_train_process_on_one_directory_is_refused(tmp_path):
     d = tmp_path / "run"
-    first = _cli("train", *TINY, "--steps", "100000", "--checkpoint-every", "200", "--run-dir", str(d), cwd=tmp_path)
+    first = _training_until_stopped(d, tmp_path)
     try:
         _wait_for(lambda: (d / "config.json").exists(), first)
         second = _cli("train", *TINY, "--seed", "1", "--run-dir", str(d), cwd=tmp_path)
@@ -286,7 +291,7 @@ def test_a_second_train_process_on_one_directory_is_refused(tmp_path):
 # ----- SIGTERM ----------------------------------------------------------------------------------------
 def test_sigterm_says_what_stopped_the_run_and_where_to_resume(tmp_path):
     d = tmp_path / "run"
-    proc = _cli("train", *TINY, "--steps", "100000", "--checkpoint-every", "200", "--run-dir", str(d), cwd=tmp_path)
+    proc = _training_until_stopped(d, tmp_path)
     try:
         _wait_for(lambda: bool(checkpoints(d)), proc)
         proc.send_signal(signal.SIGTERM)
