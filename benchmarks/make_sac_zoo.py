@@ -82,8 +82,8 @@ def write_results() -> None:
     lines = [
         "# SAC-like zoo (`zoo-sac:TASK`)",
         "",
-        "Each policy is the task's DAgger clone (`zoo:TASK`) reshaped to look like a converged SAC policy,",
-        "as the paper's sources are (`cuprl.sources.sac_like`): pre-tanh mean soft-limited to",
+        "Each policy is the task's DAgger clone (`zoo:TASK`) reshaped to SAC's equilibrium log pi (+|A| nats)",
+        "with a soft-limited mean; it is not SAC-trained (`cuprl.sources.sac_like`): pre-tanh mean soft-limited to",
         "L * tanh(mean / L), one constant std fitted by bisection so that the mean exact tanh-Gaussian",
         "log pi (sampled actions) on the task's states is +|A| = +4 nats, SAC's equilibrium at target",
         "entropy -|A|. `fit` states: 30 fresh-goal episodes of the clone, a third each with action noise",

@@ -289,7 +289,8 @@ def preset(name: str, algo: str = "sac") -> TrainConfig:
             random_steps=5_000,
             eval_every=10_000,
             torch_threads=1,  # two runs side by side, one per core; 2 threads contend badly (docs/design.md)
-            # Initial temperature 0.1 for every method (the paper: 1.0): at 1.0 the -alpha log pi term of
+            # Initial temperature 0.1 for every method (the paper's table says only "learned"; the authors' code
+            # and the paper preset start it at 1.0): at 1.0 the -alpha log pi term of
             # Eq. 7 keeps the narrow sources from ever being chosen in a short run (selection_study), and the
             # search on hammer-v3 found no setting of it that SAC or CUP learns better with at 20k steps
             # (benchmarks/results/preset_search/).

@@ -150,7 +150,8 @@ def _guided_variants() -> tuple[Variant, ...]:
 def _preset_search_variants() -> tuple[Variant, ...]:
     # The cpu preset's CUP settings, searched on hammer-v3 only (issue: never tune on the evaluation tasks):
     # initial temperature (SAC's shared setting, searched for SAC too) x the log-density in Eq. 7's score,
-    # and the source kind: the DAgger clones (zoo:) or the SAC-like policies (zoo-sac:) with the paper's scoring.
+    # and the source kind: the DAgger clones (zoo:) or the same clones reshaped to SAC's equilibrium log pi with a
+    # soft-limited mean (zoo-sac:, not SAC-trained), the latter with the paper's exact log pi in the score.
     bf16 = {"score_precision": "bf16"}
     return (Variant("sac-t1", "sac", sac={"init_temperature": 1.0}),
             Variant("sac-t0.1", "sac", sac={"init_temperature": 0.1}),

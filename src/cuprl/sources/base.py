@@ -77,10 +77,11 @@ def check_source_outputs(source: SourcePolicy, observation_dim: int, device: str
 class MeanLimitedSource(SourcePolicy):
     """A source whose pre-tanh means are clamped to +-`mean_limit` (not in the paper; docs/design.md).
 
-    Behaviour-cloned or SAC-trained sources often output pre-tanh means of 10-30 where their actions
-    saturate. Past +-3 the action moves by < 0.5% (tanh(3) = 0.995), but log pi (CUP's Eq. 7 score) and
-    any KL toward the source (CUP, PTF) grow without bound. Every learner that reuses sources gets the
-    same limited sources from `make_learner`, so no method is handicapped by the raw means.
+    cuprl's behaviour clones output pre-tanh means past where their actions saturate (largest |mean| on their
+    own task's states 5.1-344.7, benchmarks/results/zoo_sac.md; not measured for SAC-trained sources). Past +-3
+    the action moves by < 0.5% (tanh(3) = 0.995), but log pi (CUP's Eq. 7 score) and any KL toward the source
+    (CUP, PTF) grow without bound. Every learner that reuses sources gets the same limited sources from
+    `make_learner`, so no method is handicapped by the raw means.
     """
 
     def __init__(self, source: SourcePolicy, mean_limit: float):

@@ -1,14 +1,19 @@
-"""SAC-like zoo policies (`zoo-sac:TASK`): sources whose action distributions look like the paper's.
+"""SAC-like zoo policies (`zoo-sac:TASK`): DAgger clones reshaped to SAC's equilibrium log pi; not SAC-trained.
 
-Why: CUP's sources in the paper are SAC policies trained on their own tasks: stochastic, with mean
-log pi near SAC's equilibrium +|A| nats (target entropy -|A|; +4 for Meta-World's 4-D actions) and
-pre-tanh means that are not saturated. The DAgger clones of `zoo:TASK` (`cuprl.zoo_build`) are
-near-deterministic (std floor 0.1) with pre-tanh means up to |33|, so their exact tanh-Gaussian
-log pi is 5-11 nats on their own states and CUP's score Q - alpha * log pi (Eq. 7) ranks them
-below the wide target policy for a reason the paper's sources never had. A `zoo-sac:TASK` policy
-keeps the clone's behaviour but gives it a converged SAC policy's shape. `zoo:TASK` stays the
-clone, byte for byte (earlier runs reproduce); `zoo-sac:TASK` (files in zoo/sac/) is the choice for
-sources like the paper's.
+Why: CUP's sources in the paper are SAC policies trained on their own tasks; the checkpoints the
+authors ship (NagisaZj/CUP, multi-head SAC, target entropy -|A|) are stochastic, with mean log pi
+near SAC's equilibrium +|A| nats (+4 for Meta-World's 4-D actions), and not saturated (read from
+their code, not run here). cuprl has no such policies. Its DAgger clones (`zoo:TASK`,
+`cuprl.zoo_build`) are narrow (std floor 0.1) and, on the states of their own task (the `fit`
+states of benchmarks/results/zoo_sac.md), output pre-tanh means past saturation: largest |mean|
+5.1-344.7 over the 11 tasks; their mean exact tanh-Gaussian log pi there is 3.7-24.7 nats, near +4
+for six (reach, push, push-wall, hammer, push-back, pick-place-wall: 3.7-5.2) and 12.2-24.7 for the
+other five (that table's "clone" columns). CUP's score Q - alpha * log pi (Eq. 7) ranks a
+source with a high log pi below the wide target policy. A `zoo-sac:TASK` policy keeps the clone's
+behaviour, soft-limits its mean and fits one constant std so that its mean log pi is +|A|: it matches
+that one statistic of a converged SAC policy, not how such a policy was trained or what its spread
+would be state by state. `zoo:TASK` stays the clone, byte for byte (earlier runs reproduce);
+`zoo-sac:TASK` (files in zoo/sac/) is the choice where a source's log pi should sit at SAC's level.
 
 How (`make_sac_like_policy`, script `benchmarks/make_sac_zoo.py`), from the clone of the same task:
 
