@@ -5,8 +5,10 @@
 For every task under the roots (run directories found and labelled as `cuprl report` does): each
 run's mean evaluation return over all its evaluations (the area under the return curve, per
 evaluation) and its final return; the difference of the two arms' means with a 95% bootstrap interval
-(seeds resampled per arm) and P(ref > other), by `cuprl.experiments.verdict.compare`, the same
-statistics the report uses for the success AUC. Prints a markdown table.
+(seeds resampled per arm), Welch's interval, the exact permutation p and the pairs of runs each arm wins,
+by `cuprl.experiments.verdict.compare`, the same statistics and verdict rule the report uses for the
+success AUC (ahead / behind only at p <= 0.05 with the bootstrap interval excluding 0). Prints a markdown
+table.
 """
 
 from __future__ import annotations
@@ -33,9 +35,9 @@ def main() -> None:
     ap.add_argument("--ref", default="cup")
     ap.add_argument("--other", default="sac")
     a = ap.parse_args()
-    print("| task | seeds | measure | mean return " + a.ref + " | " + a.other + " | difference [95% CI] | "
-          f"P({a.ref} > {a.other}) | verdict |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| task | seeds | measure | mean return " + a.ref + " | " + a.other + " | difference | bootstrap 95% CI | "
+          "Welch 95% CI | p | pairs won | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for task, methods in sorted(returns_by_task(a.roots).items()):
         ref, other = methods.get(a.ref, []), methods.get(a.other, [])
         if not ref or not other:
@@ -46,11 +48,12 @@ def main() -> None:
                     "final": ([r[steps - 1] for r in ref], [r[steps - 1] for r in other])}
         for measure, (x, y) in measures.items():
             c = compare(task, a.ref, a.other, x, y, up_to=steps)
-            verdict = {"ahead": f"{a.ref} ahead", "behind": f"{a.ref} behind",
+            verdict = {"ahead": f"{a.ref} ahead", "behind": f"{a.ref} behind", "no verdict": "no verdict",
                        "indistinguishable": "cannot be told apart"}[c.verdict]
             print(f"| {task} | {len(ref)} vs {len(other)} | {measure} | {c.ref_mean:.1f} | {c.other_mean:.1f} | "
-                  f"{c.diff:+.1f} [{c.diff_ci[0]:+.1f}, {c.diff_ci[1]:+.1f}] | {c.poi:.2f} | {verdict} |")
-
+                  f"{c.diff:+.1f} | [{c.diff_ci[0]:+.1f}, {c.diff_ci[1]:+.1f}] | "
+                  f"[{c.welch_ci[0]:+.1f}, {c.welch_ci[1]:+.1f}] | {c.p:.3f} | {c.pairs[0]} : {c.pairs[1]} | "
+                  f"{verdict} |")
 
 if __name__ == "__main__":
     main()

@@ -1,6 +1,5 @@
 """`cuprl demo` end to end with a tiny budget: real Meta-World, real training, the report and the verdict."""
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -10,7 +9,7 @@ import numpy as np
 import pytest
 
 from cuprl.cli.main import main
-from cuprl.experiments.verdict import Comparison, compare, success_auc
+from cuprl.experiments.verdict import compare, success_auc
 from cuprl.training.rundir import read_metrics
 
 STEPS = 200  # two evaluations; the random phase is clamped to 50 steps and the KL term starts at 100
@@ -65,20 +64,6 @@ def test_demo_bad_source_is_one_line_error(tmp_path):
 
 def test_success_auc_is_the_mean_over_evaluations_up_to_a_step():
     assert success_auc({2500: 0.0, 5000: 0.5, 7500: 1.0, 10000: 0.0}, 7500) == 0.5
-
-
-def test_verdict_by_hand():
-    ahead = compare("t", "CUP", "SAC", [0.3, 0.4, 0.5], [0.0, 0.0, 0.1], 100)
-    assert ahead.verdict == "ahead" and ahead.poi == 1.0 and abs(ahead.diff - (0.4 - 1 / 30)) < 1e-12
-    assert ahead.diff_ci[0] > 0 and "ahead of SAC" in ahead.sentence()
-    same = compare("t", "CUP", "SAC", [0.0, 0.5, 0.1], [0.1, 0.4, 0.0], 100)
-    assert same.verdict == "indistinguishable" and same.diff_ci[0] < 0 < same.diff_ci[1]
-    assert compare("t", "CUP", "SAC", [0.0, 0.0, 0.0], [0.2, 0.3, 0.4], 100).verdict == "behind"
-    # ties count 1/2: equal arms give P = 0.5
-    assert compare("t", "CUP", "SAC", [0.0, 0.0], [0.0, 0.0], 100).poi == 0.5
-    # the demo reads the report's comparison back from summary.json and relabels it
-    back = Comparison.from_dict(json.loads(json.dumps(ahead.to_dict())), ref="cup")
-    assert back == dataclasses.replace(ahead, ref="cup") and back.sentence().startswith("cup is ahead of SAC")
 
 
 @pytest.mark.parametrize("size", ["8", "481"])

@@ -311,7 +311,10 @@ def test_report_from_synthetic_runs_has_every_figure(tmp_path):
     cmp = {(c["task"], c["other"]): c for c in summary["comparisons"]}
     assert set(cmp) == {(t, "sac") for t in tasks} | {("push-wall-v3", "multipolar")}
     hammer = cmp[("hammer-v3", "sac")]
-    assert hammer["verdict"] == "ahead"
+    # 3 vs 3 complete separation: the bootstrap interval excludes 0, but the exact permutation p is 2/20 (Holm
+    # over the report's three cup-vs-sac targets, each separated: 0.3): no claim at this many seeds
+    assert hammer["verdict"] == "indistinguishable" and hammer["p"] == pytest.approx(0.1)
+    assert hammer["holm_family"] == 3 and hammer["p_holm"] == pytest.approx(0.3) and hammer["pairs"] == [9, 0, 0]
     assert hammer["diff"] == pytest.approx(expected_auc - rows[("hammer-v3", "sac")]["auc"])
     assert hammer["diff_ci"][0] > 0 and hammer["poi"] == 1.0
     assert "| hammer-v3 | sac | 3 vs 3 |" in md and "| push-wall-v3 | multipolar | 3 vs 1 |" in md

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from cuprl.errors import CuprlError
+from cuprl.experiments.verdict import ALPHA
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -157,7 +159,7 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
         f"{[round(v, 3) for v in cmp.other_auc]}. CUP: {cup_settings(cup_cfg)}; sources {', '.join(demo.sources)}. "
         f"Wall time of the command that trained the runs: {wall_s / 60:.1f} min. The digits differ from one CPU "
         "to another (floating-point results drift after a few thousand steps); the verdict is what is meant to "
-        "hold: check it on another group of seeds with `--seed-start N`.", "", video_line, "",
+        f"hold. {pooling_hint(demo, out)}", "", video_line, "",
     ]
     # the verdict goes right under the report's first paragraph: it is what the demo is run for
     body = report.read_text().split("\n## ", 1)
@@ -167,8 +169,20 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
         "demo": dataclasses.asdict(demo), "wall_s": wall_s, "comparison": cmp.to_dict(),
     }, indent=2, default=str) + "\n")
     console.print(cmp.sentence(), highlight=False)
+    if cmp.verdict == "indistinguishable" and cmp.p_min > ALPHA:
+        console.print(pooling_hint(demo, out), highlight=False)
     console.print(f"report: {report}", highlight=False)
     return report
+
+
+def pooling_hint(demo: DemoConfig, out: Path) -> str:
+    """How to get a verdict that one group of seeds cannot give: a second group, reported together with the
+    first (the report pools every run directory it is given)."""
+    n = len(demo.seed_list())
+    nxt = demo.seed_start + n
+    return (f"{n} seeds per arm can give no two-sided permutation p below {2 / math.comb(2 * n, n):.2f}; to pool a "
+            f"second group of {n} seeds (p can then reach {2 / math.comb(4 * n, 2 * n):.4f}): `cuprl demo --seed-start "
+            f"{nxt} --out {out}_s{nxt}` and then `cuprl report {out}/runs {out}_s{nxt}/runs --out {out}_pooled`.")
 
 
 def _video(run_dir: Path, task: str, out: Path, console, size: int) -> str:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from cuprl.experiments.report_runs import Groups, RunRecord
 from cuprl.experiments.report_stats import ReportNumbers
+from cuprl.experiments.verdict import ALPHA, MIN_SEEDS
 
 
 @dataclass
@@ -34,6 +35,20 @@ def shown(path: Path, out: Path) -> str:
         return Path(path).resolve().relative_to(Path(out).resolve()).as_posix()
     except ValueError:
         return str(path)
+
+
+def ci_cell(ci: Sequence[float]) -> str:
+    """An interval as a table cell; a point (every resample alike, or one run) is not shown as an interval."""
+    lo, hi = ci
+    if math.isnan(lo) or math.isnan(hi):
+        return "-"
+    return f"{lo:+.2f} (a point)" if lo == hi else f"[{lo:+.2f}, {hi:+.2f}]"
+
+
+def pairs_cell(pairs: Sequence[int]) -> str:
+    """'7 : 2 (0 tied)' -> the pairs of runs each arm wins, ties only where there are some."""
+    wins, losses, ties = pairs
+    return f"{wins} : {losses}" + (f" ({ties} tied)" if ties else "")
 
 
 def fmt(x: float | None, digits: int = 2) -> str:
@@ -59,20 +74,27 @@ def render_markdown(dirs: Sequence[str | Path], out: Path, runs: Sequence[RunRec
            "budgets it separates methods whose final success is still 0.", "",
            "| task | method | seeds | at step | success | 95% CI | AUC | return |", "|---|---|---|---|---|---|---|---|"]
     for row in numbers.table:
-        ci = f"[{fmt(row['lo'])}, {fmt(row['hi'])}]" if row["seeds"] > 1 else "- (1 seed)"
+        ci = ("- (1 seed)" if row["seeds"] < 2 else "- (no spread across seeds)" if row["lo"] == row["hi"]
+              else f"[{fmt(row['lo'])}, {fmt(row['hi'])}]")
         md.append(f"| {row['task']} | {row['method']} | {row['seeds']} | {row['at_step']} | {fmt(row['success'])} | "
                   f"{ci} | {fmt(row['auc'])} | {fmt(row['return'], 1)} |")
     if numbers.comparisons:
         md += ["", f"## {reference} against each method, per task", "",
                f"Area under the success curve (AUC, as above) per run; {reference}'s mean minus the other's with a "
-               "95% bootstrap interval (seeds resampled per arm), and P("
-               f"{reference} > other) over pairs of runs (ties 1/2). Ahead / behind only when the interval excludes "
-               "0.", "",
-               "| task | vs | seeds | AUC | AUC other | difference | 95% CI | P(better) | verdict |",
-               "|---|---|---|---|---|---|---|---|---|"]
+               "95% bootstrap interval (seeds resampled per arm) and Welch's t interval; the two-sided exact "
+               "permutation p of the difference (Holm-adjusted across the tasks for each method where there are "
+               f"several), and the pairs of runs ({reference} run, other run) each arm wins. Ahead / behind only "
+               f"when p <= {ALPHA} and the bootstrap interval excludes 0; no verdict below {MIN_SEEDS} seeds per "
+               "arm.", "",
+               "| task | vs | seeds | AUC | AUC other | difference | bootstrap 95% CI | Welch 95% CI | p | Holm p "
+               "| pairs won | verdict |",
+               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         md += [f"| {c['task']} | {c['other']} | {len(c['ref_auc'])} vs {len(c['other_auc'])} | {fmt(c['ref_mean'])} | "
-               f"{fmt(c['other_mean'])} | {c['diff']:+.2f} | [{c['diff_ci'][0]:+.2f}, {c['diff_ci'][1]:+.2f}] | "
-               f"{fmt(c['poi'])} | {c['verdict']} |" for c in numbers.comparisons]
+               f"{fmt(c['other_mean'])} | {c['diff']:+.2f} | {ci_cell(c['diff_ci'])} | {ci_cell(c['welch_ci'])} | "
+               f"{c['p']:.3f}{'' if c['p_exact'] else ' (MC)'} | "
+               f"{'-' if c.get('p_holm') is None else format(c['p_holm'], '.3f')} | "
+               f"{pairs_cell(c['pairs'])} | "
+               f"{c['verdict']} |" for c in numbers.comparisons]
     md += ["", "## Success rate during training", "", f"![success rate]({rel(figures.success)})", "",
            "## Return during training", "", f"![return]({rel(figures.returns)})", "",
            "## Aggregate over tasks", "",

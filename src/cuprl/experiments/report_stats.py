@@ -18,7 +18,7 @@ import numpy as np
 
 from cuprl.experiments import stats
 from cuprl.experiments.report_runs import RETURN, SUCCESS, Groups, curve
-from cuprl.experiments.verdict import compare, success_auc
+from cuprl.experiments.verdict import adjust_across_targets, compare, success_auc
 
 BACKEND = "numpy"  # recorded in summary.json: how the aggregate intervals were computed
 
@@ -165,8 +165,9 @@ def report_numbers(groups: Groups, reference: str | None, algo_of: dict[str, str
 
 def task_comparisons(groups: Groups, reference: str | None, at: dict[str, int], seed: int = 0) -> list[dict]:
     """Per task, the reference method against each other method on the area under the success curve up to
-    the task's final step (`cuprl.experiments.verdict.compare`: intervals across seeds, P(ref > other), a
-    verdict). Its own generator per comparison, so the report's other numbers do not move."""
+    the task's final step (`cuprl.experiments.verdict.compare`: intervals across seeds, the permutation p,
+    P(ref > other), a verdict), the p Holm-adjusted across the tasks for each pair of methods. Its own
+    generator per comparison, so the report's other numbers do not move."""
     if reference is None:
         return []
     out = []
@@ -179,7 +180,7 @@ def task_comparisons(groups: Groups, reference: str | None, at: dict[str, int], 
                 continue
             other_auc = [success_auc(r.series(SUCCESS), at[task]) for r in recs]
             try:
-                out.append(compare(task, reference, label, ref_auc, other_auc, at[task], seed=seed).to_dict())
+                out.append(compare(task, reference, label, ref_auc, other_auc, at[task], seed=seed))
             except ValueError:  # an arm without any evaluation up to that step
                 continue
-    return out
+    return [c.to_dict() for c in adjust_across_targets(out)]
