@@ -10,6 +10,8 @@ import argparse
 import shutil
 from pathlib import Path
 
+import strip_paths  # benchmarks/, beside this script
+
 from cuprl.analysis.plots import plot_curves, plot_selection
 from cuprl.experiments.report import markdown_table, summary_table
 
@@ -38,6 +40,7 @@ def main() -> None:
     cup = [d for ds in runs.values() for d in ds if "cup" in d.name]
     if cup:
         plot_selection(cup, out / "cup_selection.png", title=args.title)
+    strip_paths.main([str(out / "runs")])  # committed copies name no folder of this machine
     (out / "summary.md").write_text(markdown_table(summary_table(runs)) + "\n")
     print((out / "summary.md").read_text())
 

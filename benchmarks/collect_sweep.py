@@ -15,7 +15,11 @@ import argparse
 import shutil
 from pathlib import Path
 
+import strip_paths  # benchmarks/, beside this script
+
 from cuprl.training.rundir import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
 
 FILES = ("config.json", "experiment.json", "metrics.csv", "policy.json")
 
@@ -50,6 +54,8 @@ def main() -> None:
     args = p.parse_args()
     n, left_out = collect(Path(args.dest), [Path(r) for r in args.roots], args.min_steps)
     print(f"copied {n} run(s) into {args.dest}")
+    if Path(args.dest).resolve().is_relative_to(REPO):  # the copies are for committing: no paths of this machine
+        strip_paths.main([args.dest])
     for run in left_out:
         print(f"left out (incomplete): {run}")
 

@@ -1,6 +1,6 @@
 #!/bin/bash
 # usage: run_one.sh PRESET SEED ARGS...
 p=$1; s=$2; shift 2
-export PYTHONPATH=/work/frozen/v4/src MUJOCO_GL=egl
+export PYTHONPATH=src MUJOCO_GL=egl
 python -m cuprl.cli.main train --task reach-v3 --algo sac --preset cpu --steps 30000 --seed $s --eval-every 2500 \
-  --run-dir /work/presetexp/runs/$p/s$s --no-progress --torch-threads 1 "$@" > /work/presetexp/logs/$p-s$s.log 2>&1
+  --run-dir benchmarks/results/preset_learning/runs/$p/s$s --no-progress --torch-threads 1 "$@" > benchmarks/results/preset_learning/logs/$p-s$s.log 2>&1
