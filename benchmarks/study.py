@@ -22,16 +22,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(os.environ.get("CUPRL_STUDY_REPO") or Path(__file__).resolve().parents[1])
+"""the repository the campaign writes into (its children run from the code snapshot, and are told this)"""
 STUDY = Path("experiments/study")
 RESULTS = Path("benchmarks/results/study")
 
@@ -56,12 +58,36 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}", flush=True)
 
 
+CODE = STUDY / "code"
+"""a git worktree of the commit the campaign trains with: runs never import a half-edited working tree"""
+
+
+def code_snapshot(update: bool) -> str:
+    """The campaign's code: a detached worktree at a commit (HEAD when made or with --update-code)."""
+    if update and CODE.exists():
+        subprocess.run(["git", "worktree", "remove", "--force", str(CODE)], cwd=REPO, check=True)
+    if not CODE.exists():
+        subprocess.run(["git", "worktree", "add", "--detach", str(CODE), "HEAD"], cwd=REPO, check=True,
+                       capture_output=True)
+    return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO / CODE, check=True, capture_output=True,
+                          text=True).stdout.strip()
+
+
+def child_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO / CODE / "src"), "CUPRL_STUDY_REPO": str(REPO)}
+
+
 def run(cmd: list[str]) -> int:
-    """One child command; SIGTERM of the campaign is passed on to it (cuprl checkpoints and exits)."""
+    """One child command; SIGTERM of the campaign is passed on to it (cuprl checkpoints and exits).
+    `cuprl ...` runs as `python -m cuprl.cli.main ...` from the campaign's code snapshot."""
     if _stop.is_set():
         return -1
     log("$ " + " ".join(cmd))
-    p = subprocess.Popen(cmd, cwd=REPO)
+    if cmd[0] == "cuprl":
+        cmd = [sys.executable, "-m", "cuprl.cli.main", *cmd[1:]]
+    elif cmd[:2] == [sys.executable, "benchmarks/study.py"]:
+        cmd = [sys.executable, str(REPO / CODE / "benchmarks/study.py"), *cmd[2:]]
+    p = subprocess.Popen(cmd, cwd=REPO, env=child_env())
     with _lock:
         _children.add(p)
     try:
@@ -129,7 +155,67 @@ def source_chain(task: str) -> None:
                 if not _stop.is_set():
                     log(f"{task}: training failed; rerun the campaign to retry")
                 return
-        evaluate_source(d, stage)
+        if run([sys.executable, "benchmarks/study.py", "--evaluate-source", task, str(stage)]) != 0:
+            return
+
+
+def source_decision() -> dict | None:
+    """None while part 0 runs; then which source set the study uses (issue 30, part 0): the SAC-trained
+    sources if all three reached the threshold, else the DAgger clones (and part 5 gains the 3-seed hammer
+    comparison of the two sets)."""
+    if not all(source_done(t) for t in SOURCE_TASKS):
+        return None
+    accepted = {t: source_eval(source_run_dir(t))["accepted_at"] for t in SOURCE_TASKS}
+    rl = all(v is not None for v in accepted.values())
+    return {"accepted_at": accepted, "set": "zoo-rl" if rl else "zoo",
+            "sources": [f"{'zoo-rl' if rl else 'zoo'}:{t}" for t in ("reach-v3", "push-v3", "pick-place-v3")]}
+
+
+def ship_source(task: str, zoo_dir: Path = REPO / "src/cuprl/zoo/rl") -> Path:
+    """Ship an accepted SAC source as `zoo-rl:TASK`: its weights and a card with the steps, seed, success over
+    the 50 fresh-goal episodes, the mean exact log pi of its sampled actions on its own stochastic states,
+    and the commands that made it."""
+    import torch
+
+    from cuprl.policies.export import load_policy, save_policy
+    from cuprl.sources.sac_like import evaluate_stochastic, mean_log_pi
+
+    d = source_run_dir(task)
+    rec = source_eval(d)
+    if rec is None or rec.get("accepted_at") is None:
+        raise SystemExit(f"{task}: not accepted (success below {SOURCE_SUCCESS} at every stage)")
+    actor, card = load_policy(d)
+    stoch, states = evaluate_stochastic(actor, task, SOURCE_EVAL_SEED, episodes=10)
+    with torch.no_grad():
+        mean, log_std = actor(torch.as_tensor(states, dtype=torch.float32))
+    log_pi = mean_log_pi(mean, log_std, samples=4, seed=0)
+    cfg = json.loads((d / "config.json").read_text())
+    out = save_policy(zoo_dir / f"{task}.safetensors", actor, {
+        "name": f"zoo-rl:{task}", "task": task, "source_kind": "sac_trained",
+        "made_by": "cuprl train --algo sac on the task's own reward (cpu preset), the study's part 0",
+        "command": [" ".join(c) for c in _source_commands(task, rec)],
+        "env_steps": card["env_steps"], "seeds": [0], "warm_start": None, "precision": PRECISION,
+        "eval": {"episodes": rec["episodes"], "eval_seed": rec["seed"], "success_rate": rec["stages"][-1]["success"],
+                 "mean_return": rec["stages"][-1]["return"], "deterministic": True, "fresh_goals": True,
+                 "stages": rec["stages"]},
+        "stochastic_eval": {**stoch, "eval_seed": SOURCE_EVAL_SEED},
+        "mean_log_pi_own_states": {"value": log_pi, "states": int(states.shape[0]),
+                                   "measure": "exact tanh-Gaussian log pi at 4 sampled actions per state, averaged, "
+                                              "on 10 of its own stochastic fresh-goal episodes"},
+        "versions": cfg.get("versions", {}),
+    })
+    log(f"shipped zoo-rl:{task}: {out[0].relative_to(REPO)}")
+    return out[0]
+
+
+def _source_commands(task: str, rec: dict) -> list[list[str]]:
+    d = str(source_run_dir(task))
+    cmds = []
+    for i, st in enumerate(rec["stages"]):
+        cmd = ["cuprl", "train", "--task", task, "--algo", "sac", "--seed", "0", "--steps", str(st["steps"]),
+               "--run-dir", d, "--eval-every", "10000", "--sac.precision", PRECISION, "--no-progress"]
+        cmds.append(cmd + (["--resume"] if i else []))
+    return cmds
 
 
 # ---- part 2 (SAC arm: needs no source set) ----------------------------------------------------------
@@ -139,12 +225,38 @@ def experiment_cmd(name: str, tasks: tuple[str, ...], methods: str, seeds: int, 
             "--out", str(STUDY / sub)]
 
 
-def sweep_finished(root: Path, runs: int) -> bool:
-    status = root / "sweep_status.json"
-    if not status.exists():
-        return False
-    counts = json.loads(status.read_text()).get("counts", {})
-    return counts.get("done", 0) + counts.get("skipped", 0) >= runs
+def sweep_runs(name: str) -> list:
+    """The runs of one of the study's CUP sweeps, `partN-cup-TASK`: the experiment's grid with the part-0
+    source set and every network and the scoring pass in fp32."""
+    import dataclasses
+
+    from cuprl.experiments.grid import expand
+
+    part, _, task = name.split("-", 2)
+    decision = source_decision()
+    if decision is None:
+        raise SystemExit(f"{name}: part 0 (the source set) is not decided yet")
+    kind = decision["set"]
+
+    def fp32_scoring(cfg):
+        return dataclasses.replace(cfg, cup=dataclasses.replace(cfg.cup, score_precision=PRECISION))
+
+    return expand("main", out=STUDY / part / "cup", steps=BUDGET, seeds=SEEDS_MAIN, precision=PRECISION, tasks=[task],
+                  methods=["cup"], eval_every=EVAL_EVERY,
+                  source_map=lambda spec: spec.replace("zoo:", f"{kind}:", 1), configure=fp32_scoring)
+
+
+def sweep(name: str) -> int:
+    from cuprl.experiments.sweep import run_sweep
+
+    summary = run_sweep(sweep_runs(name), workers=1, show_progress=False)
+    return 1 if summary.failed else 0
+
+
+def part_finished(part: str, task: str, method: str, seeds: int) -> bool:
+    """Every seed of one method of a part trained to the budget (each method sweeps into OUT = part/method)."""
+    return all(trained_steps(STUDY / part / method / "main" / task / method / f"s{s}") >= BUDGET
+               for s in range(seeds))
 
 
 @dataclass
@@ -153,17 +265,21 @@ class Job:
     part: int
     fn: object
     done: object
-    depends: tuple[str, ...] = field(default_factory=tuple)
+    ready: object = lambda: True  # noqa: E731  (a job that waits for another part's outcome)
 
 
 def jobs() -> list[Job]:
     out = [Job(f"sources/{t}", 0, (lambda t=t: source_chain(t)), (lambda t=t: source_done(t)))
            for t in SOURCE_TASKS]
     for task in PART2_TASKS:
-        cmd = experiment_cmd("main", (task,), "sac", SEEDS_MAIN, "part2")
+        cmd = experiment_cmd("main", (task,), "sac", SEEDS_MAIN, "part2/sac")
         out.append(Job(f"part2/{task}/sac", 2, (lambda cmd=cmd: run(cmd)),
-                       (lambda task=task: all(trained_steps(STUDY / "part2" / "main" / task / "sac" / f"s{s}") >= BUDGET
-                                              for s in range(SEEDS_MAIN)))))
+                       (lambda task=task: part_finished("part2", task, "sac", SEEDS_MAIN))))
+    for task in PART2_TASKS:  # once part 0 has decided the source set
+        cmd = [sys.executable, "benchmarks/study.py", "--sweep", f"part2-cup-{task}"]
+        out.append(Job(f"part2/{task}/cup", 2, (lambda cmd=cmd: run(cmd)),
+                       (lambda task=task: part_finished("part2", task, "cup", SEEDS_MAIN)),
+                       ready=lambda: source_decision() is not None))
     return out
 
 
@@ -172,15 +288,30 @@ def campaign(lanes: int) -> int:
     log(f"campaign: {len(pending)} unfinished jobs: {', '.join(j.name for j in pending)}")
     queue = list(pending)
     qlock = threading.Lock()
+    busy = [0]
 
     def lane() -> None:
         while not _stop.is_set():
             with qlock:
                 if not queue:
                     return
-                job = queue.pop(0)
+                ready = [j for j in queue if j.ready()]
+                if not ready and busy[0] == 0:  # nothing runs that could make a waiting job ready
+                    log(f"waiting jobs that cannot start: {', '.join(j.name for j in queue)}")
+                    return
+                job = ready[0] if ready else None
+                if job is not None:
+                    queue.remove(job)
+                    busy[0] += 1
+            if job is None:  # every job left waits for a part still running in the other lane
+                time.sleep(30)
+                continue
             log(f"start {job.name}")
-            job.fn()
+            try:
+                job.fn()
+            finally:
+                with qlock:
+                    busy[0] -= 1
             log(f"{'stopped' if _stop.is_set() else 'ended'} {job.name} (finished: {job.done()})")
 
     threads = [threading.Thread(target=lane, daemon=True) for _ in range(lanes)]
@@ -250,15 +381,34 @@ def main() -> int:
     ap.add_argument("--lanes", type=int, default=2, help="jobs at once (default 2: one per core)")
     ap.add_argument("--status", action="store_true")
     ap.add_argument("--collect", action="store_true")
+    ap.add_argument("--update-code", action="store_true",
+                    help="train with the current HEAD from now on (runs keep their own settings)")
+    ap.add_argument("--evaluate-source", nargs=2, metavar=("TASK", "STEPS"), help=argparse.SUPPRESS)
+    ap.add_argument("--sweep", metavar="NAME", help=argparse.SUPPRESS)
+    ap.add_argument("--ship-sources", action="store_true", help="ship part 0's accepted sources as zoo-rl:TASK")
     a = ap.parse_args()
-    import os
-
     os.chdir(REPO)
     if a.status:
         return status()
     if a.collect:
         return collect()
+    if a.evaluate_source:
+        evaluate_source(source_run_dir(a.evaluate_source[0]), int(a.evaluate_source[1]))
+        return 0
+    if a.sweep:
+        return sweep(a.sweep)
+    if a.ship_sources:
+        decision = source_decision()
+        if decision is None:
+            raise SystemExit("part 0 is not finished")
+        for t in SOURCE_TASKS:
+            if decision["accepted_at"][t] is not None:
+                ship_source(t)
+        print(json.dumps(decision))
+        return 0
     STUDY.mkdir(parents=True, exist_ok=True)
+    commit = code_snapshot(a.update_code)
+    log(f"campaign code: commit {commit} ({CODE})")
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
     return campaign(a.lanes)

@@ -1,4 +1,5 @@
-"""Source specs, as the CLI takes them: `zoo:TASK`, `scripted:TASK[:STD]`, `random[:SEED]`, or a path.
+"""Source specs, as the CLI takes them: `zoo:TASK`, `zoo-sac:TASK`, `zoo-rl:TASK`, `scripted:TASK[:STD]`,
+`random[:SEED]`, or a path.
 
 A path is a cuprl exported policy (`policy.safetensors` + `policy.json`, or either file's name) or
 a cuprl run directory (its exported `policy.*`).
@@ -14,6 +15,12 @@ from cuprl.sources.base import ActorSource, RandomSource, SourcePolicy
 from cuprl.sources.scripted import ScriptedSource
 from cuprl.sources.zoo import SPEC_HELP, ZOO_DIR, zoo_policy_path  # noqa: F401  (the catalogue's; no torch)
 
+SUB_ZOOS = {
+    "zoo-sac": ("sac", "SAC-like"),  # DAgger clones reshaped to SAC's equilibrium log pi (cuprl.sources.sac_like)
+    "zoo-rl": ("rl", "SAC-trained"),  # SAC trained on the task's own reward (the study's part 0: benchmarks/study.py)
+}
+"""spec kind -> (folder under the zoo, what its policies are)"""
+
 
 def load_source(spec: str, observation_dim: int, action_dim: int, device: str = "cpu") -> SourcePolicy:
     """Build the source named by `spec` and check it fits the target env's spaces."""
@@ -23,11 +30,12 @@ def load_source(spec: str, observation_dim: int, action_dim: int, device: str = 
         if kind == "zoo" and rest:
             actor, _ = load_policy(zoo_policy_path(rest), device)
             source: SourcePolicy = ActorSource(actor, name=spec)
-        elif kind == "zoo-sac" and rest:  # SAC-like reshaped clones (cuprl.sources.sac_like), zoo/sac/
-            path = ZOO_DIR / "sac" / f"{rest}.safetensors"
+        elif kind in SUB_ZOOS and rest:
+            folder, what = SUB_ZOOS[kind]
+            path = ZOO_DIR / folder / f"{rest}.safetensors"
             if not path.exists():
-                have = ", ".join(sorted(p.stem for p in (ZOO_DIR / "sac").glob("*.safetensors"))) or "nothing yet"
-                raise CuprlError(f"the SAC-like zoo has no policy for {rest!r}; it has: {have}")
+                have = ", ".join(sorted(p.stem for p in (ZOO_DIR / folder).glob("*.safetensors"))) or "nothing yet"
+                raise CuprlError(f"the {what} zoo has no policy for {rest!r}; it has: {have}")
             actor, _ = load_policy(path, device)
             source = ActorSource(actor, name=spec)
         elif kind == "scripted" and rest:

@@ -18,7 +18,8 @@ from cuprl.errors import CuprlError
 from cuprl.policies.card import policy_paths, read_card
 
 ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
-SPEC_HELP = "zoo:TASK, zoo-sac:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl policy/run directory"
+SPEC_HELP = ("zoo:TASK, zoo-sac:TASK, zoo-rl:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl "
+             "policy/run directory")
 """the source specs cuprl.sources.specs.load_source takes"""
 
 ZOO_TASKS: tuple[str, ...] = (
