@@ -73,6 +73,18 @@ def code_snapshot(update: bool) -> str:
                           text=True).stdout.strip()
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
 def child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(REPO / CODE / "src"), "CUPRL_STUDY_REPO": str(REPO)}
 
@@ -358,7 +370,84 @@ def collect() -> int:
             if (d / sub).is_dir():
                 shutil.copytree(d / sub, dest / sub, dirs_exist_ok=True)
         n += 1
+    if (STUDY / "stretches.jsonl").exists():
+        shutil.copy2(STUDY / "stretches.jsonl", REPO / RESULTS / "stretches.jsonl")
     print(f"copied {n} finished runs to {RESULTS}")
+    return 0
+
+
+PARTS = {
+    0: ("SAC sources on reach, push, pick-place (own rewards, <= 500k)", len(SOURCE_TASKS)),
+    2: ("CUP and SAC on hammer-v3, push-wall-v3, seeds 0-5", 2 * 2 * SEEDS_MAIN),
+    3: ("MULTIPOLAR, PTF, HAAR, MAMBA on hammer-v3, push-wall-v3, seeds 0-2", 4 * 2 * 3),
+    4: ("CUP and SAC on peg-insert-side, pick-place-wall, push-back, shelf-place, seeds 0-5", 4 * 2 * SEEDS_MAIN),
+    5: ("random sources on push-wall-v3 (set + 3 random, 3 random alone), seeds 0-2", 2 * 3),
+}
+
+
+def _committed_runs(root: Path) -> list[Path]:
+    return sorted(p.parent for p in root.rglob("config.json")) if root.exists() else []
+
+
+def report() -> int:
+    """docs/study.md from what is committed under benchmarks/results/study/ (finished runs only), plus the
+    campaign's progress; the figures and tables of finished parts come from `cuprl report`."""
+    res = REPO / RESULTS
+    lines = ["# The paper's study at 150k env steps per run", "",
+             "The campaign of issue 30, run part by part on this project's 2-core CPUs with `benchmarks/study.py`; "
+             "its fixed settings are in [docs/experiments.md](experiments.md#the-study-at-150k-fixed-settings-issue-30"
+             "-part-1). Only finished runs are committed (`benchmarks/results/study/`, the same relative paths as "
+             "in `experiments/study/`); this page is rebuilt from them with `python benchmarks/study.py --report`.",
+             "", "## Progress", "", "| part | what | finished runs | of |", "|---|---|---|---|"]
+    counts = {0: len(_committed_runs(res / "sources"))}
+    for part in (2, 3, 4, 5):
+        counts[part] = len(_committed_runs(res / f"part{part}"))
+    for part, (what, total) in PARTS.items():
+        lines.append(f"| {part} | {what} | {counts[part]} | {total} |")
+    stretches = [json.loads(x) for x in (res / "stretches.jsonl").read_text().splitlines()] if (
+        res / "stretches.jsonl").exists() else []
+    cpus = sorted({f"{s['cpu']} ({s['cores']} cores)" for s in stretches})
+    lines += ["", "CPUs the campaign ran on (one line per stretch of work, with the commit it trained with, in "
+              f"`benchmarks/results/study/stretches.jsonl`): {', '.join(cpus) or 'none yet'}.", "",
+              "## Part 0: sources of the paper's kind", "",
+              "SAC (cpu preset, fp32, seed 0) on each source task's own reward, trained in stages; after each "
+              f"stage the exported policy plays {SOURCE_EVAL_EPISODES} fresh-goal deterministic episodes (evaluation "
+              f"seed {SOURCE_EVAL_SEED}), and the chain stops at the first stage with success >= {SOURCE_SUCCESS}.", "",
+              "| source task | stages (env steps: success) | accepted at | state |", "|---|---|---|---|"]
+    for task in SOURCE_TASKS:
+        rec = None
+        for base in (res, REPO / STUDY):  # committed, else the campaign's current state
+            path = base / "sources" / task / "sac" / "s0" / "source_eval.json"
+            if path.exists():
+                rec = json.loads(path.read_text())
+                where = "finished, committed" if base == res else "running (not committed)"
+                break
+        if rec is None:
+            lines.append(f"| {task} | - | - | not started |")
+            continue
+        stages = ", ".join(f"{s['steps'] // 1000}k: {s['success']:.2f}" for s in rec["stages"])
+        acc = rec.get("accepted_at")
+        done = acc is not None or rec["stages"][-1]["steps"] >= SOURCE_STAGES[-1]
+        lines.append(f"| {task} | {stages} | {acc if acc is not None else '-'} | "
+                     f"{where if done else 'running (not committed)'} |")
+    decision = None
+    dec_path = res / "sources" / "decision.json"
+    if dec_path.exists():
+        decision = json.loads(dec_path.read_text())
+    lines += ["", f"Source set: {', '.join(decision['sources']) if decision else 'not decided yet (part 0 runs)'}.", ""]
+    for part in (2, 3, 4, 5):
+        runs = _committed_runs(res / f"part{part}")
+        if not runs:
+            continue
+        out = res / f"report_part{part}"
+        from cuprl.experiments.paper_report import build_report
+
+        build_report([res / f"part{part}"], out)
+        lines += [f"## Part {part}: {PARTS[part][0]}", "",
+                  f"{len(runs)} finished runs; figures, tables and verdicts: "
+                  f"[report]({os.path.relpath(out / 'report.md', REPO / 'docs')}).", ""]
+    (REPO / "docs" / "study.md").write_text("\n".join(lines) + "\n")
+    print("wrote docs/study.md")
     return 0
 
 
@@ -381,6 +470,7 @@ def main() -> int:
     ap.add_argument("--lanes", type=int, default=2, help="jobs at once (default 2: one per core)")
     ap.add_argument("--status", action="store_true")
     ap.add_argument("--collect", action="store_true")
+    ap.add_argument("--report", action="store_true", help="rebuild docs/study.md from benchmarks/results/study/")
     ap.add_argument("--update-code", action="store_true",
                     help="train with the current HEAD from now on (runs keep their own settings)")
     ap.add_argument("--evaluate-source", nargs=2, metavar=("TASK", "STEPS"), help=argparse.SUPPRESS)
@@ -392,6 +482,8 @@ def main() -> int:
         return status()
     if a.collect:
         return collect()
+    if a.report:
+        return report()
     if a.evaluate_source:
         evaluate_source(source_run_dir(a.evaluate_source[0]), int(a.evaluate_source[1]))
         return 0
@@ -408,7 +500,11 @@ def main() -> int:
         return 0
     STUDY.mkdir(parents=True, exist_ok=True)
     commit = code_snapshot(a.update_code)
-    log(f"campaign code: commit {commit} ({CODE})")
+    machine = {"start": time.strftime("%Y-%m-%dT%H:%M:%S"), "commit": commit, "cpu": cpu_model(),
+               "cores": os.cpu_count()}
+    with (STUDY / "stretches.jsonl").open("a") as f:  # which CPU trained which stretch (runs span machines)
+        f.write(json.dumps(machine) + "\n")
+    log(f"campaign code: commit {commit} ({CODE}); CPU {machine['cpu']}, {machine['cores']} cores")
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
     return campaign(a.lanes)
