@@ -222,12 +222,34 @@ def test_help_is_fast_and_imports_no_torch(tmp_path):
     assert r.stdout.strip() == "False", r.stderr
 
 
-def test_spec_help_copy_matches():
-    from cuprl.cli.sources_cmd import SPEC_HELP
-    from cuprl.sources.specs import SPEC_HELP as REAL
+def test_spec_help_names_exactly_the_kinds_that_are_accepted():
+    """SPEC_HELP (the help of --sources and of `cuprl sources show`, and every "expected ..." error) lists the
+    spec kinds. Every listed kind works in `load_source` (training) and in `describe_spec` (`cuprl sources
+    show`); the code's kinds (zoo, scripted, random and the sub-zoos of SUB_ZOOS) are exactly the listed ones;
+    a kind not listed is refused by both with the list. (`sources show zoo-sac:TASK` was refused before.)"""
+    import re
 
-    assert SPEC_HELP == REAL
+    from cuprl.cli.sources_cmd import describe_spec
+    from cuprl.errors import CuprlError
+    from cuprl.sources.specs import SPEC_HELP, SUB_ZOOS, ZOO_DIR, load_source
+    from cuprl.sources.zoo import zoo_policy_path
 
+    listed = set(re.findall(r"(?:^|, )([a-z][\w-]*)\[?:", SPEC_HELP))
+    assert {"zoo", "scripted", "random", *SUB_ZOOS} == listed
+    examples = {"zoo": "zoo:reach-v3", "scripted": "scripted:reach-v3:0.2", "random": "random:3",
+                **{kind: f"{kind}:reach-v3" for kind in SUB_ZOOS}}
+    calls = {"load_source": lambda s: load_source(s, 39, 4), "describe_spec": describe_spec}
+    for spec in [*examples.values(), str(zoo_policy_path("reach-v3"))]:  # and "a path to a cuprl policy"
+        kind = spec.partition(":")[0]
+        for name, call in calls.items():
+            try:
+                assert call(spec), (name, spec)
+            except CuprlError as e:  # only a sub-zoo that ships nothing yet may say so
+                empty = kind in SUB_ZOOS and not any((ZOO_DIR / SUB_ZOOS[kind][0]).glob("*.json"))
+                assert empty and "has no policy" in str(e), (name, spec, str(e))
+    for call in calls.values():
+        with pytest.raises(CuprlError, match=re.escape(SPEC_HELP)):
+            call("sb3:model.zip")  # a kind not listed
 
 def test_full_disk_is_one_line(tmp_path, capsys, monkeypatch):
     import errno

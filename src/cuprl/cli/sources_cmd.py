@@ -7,6 +7,7 @@ once; `make` distils one Meta-World scripted expert into a zoo policy (cuprl.zoo
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,12 +142,20 @@ def _human_size(n: int) -> str:
 def describe_spec(spec: str) -> str:
     """The card of `spec` as indented JSON, or a one-line description for scripted:/random specs."""
     from cuprl.policies.card import read_card
-    from cuprl.sources.zoo import zoo_policy_path
+    from cuprl.sources.zoo import ZOO_DIR, zoo_policy_path
 
     spec = spec.strip()
     kind, _, rest = spec.partition(":")
     if kind == "zoo" and rest:
         return json.dumps(read_card(zoo_policy_path(rest)), indent=2)
+    if kind.startswith("zoo-") and re.search(rf"(^|, ){re.escape(kind)}:", SPEC_HELP) and rest:
+        # a sub-zoo (zoo-sac: zoo/sac/, zoo-rl: zoo/rl/; cuprl.sources.specs.SUB_ZOOS, which imports torch)
+        folder = ZOO_DIR / kind.removeprefix("zoo-")
+        path = folder / f"{rest}.json"
+        if not path.exists():
+            have = ", ".join(sorted(p.stem for p in folder.glob("*.json"))) or "nothing yet"
+            raise CuprlError(f"the {kind} zoo (zoo/{folder.name}/) has no policy for {rest!r}; it has: {have}")
+        return json.dumps(read_card(path), indent=2)
     if kind == "scripted" and rest:
         from cuprl.sources.scripted import scripted_expert
 
