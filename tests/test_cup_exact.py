@@ -69,16 +69,25 @@ def set_linear_critic(q: QEnsemble, const, coef, offset: float = 10.0) -> None:
             layers[-1].bias[h, 0, 0] = float(const[h]) - offset * float(np.sum(coef[h]))
 
 
-def hand_regularizer(eps, beta1, beta2, *, reduce="max", alpha=ALPHA, kl="target||guidance", v_from="target"):
+def hand_regularizer(eps, beta1, beta2, *, reduce="max", alpha=ALPHA, kl="target||guidance", v_from="target",
+                     log_prob="tanh"):
     """The paper's Eqs. (7), (11), (12) on the case above, float64; eps (k, B, C, A) the scoring noise.
-    The keyword arguments switch to the wrong variants, to show the case tells them apart."""
+    The keyword arguments switch to the wrong variants, to show the case tells them apart. `log_prob`
+    "gaussian": Eq. (7)'s log pi as the authors' code scores it (`--cup.score-log-prob gaussian`): the pre-tanh
+    Gaussian density without the tanh log-det term, except on the target's (last column's) first sample."""
     n_b, n_src = OBS.shape[0], len(SOURCES)
     means = np.concatenate([np.stack([np.broadcast_to(m, (n_b, 2)) for m, _ in SOURCES], 1), TARGET_MEAN[:, None]], 1)
     log_stds = np.concatenate([np.stack([np.broadcast_to(s, (n_b, 2)) for _, s in SOURCES], 1),
                                TARGET_LOG_STD[:, None]], 1)
     u = means[None] + np.exp(log_stds)[None] * eps
     a = np.tanh(u)
-    log_pi = (-0.5 * eps**2 - log_stds - 0.5 * LOG_2PI - np.log1p(-np.tanh(u) ** 2)).sum(-1)  # (k, B, C)
+    gauss = -0.5 * eps**2 - log_stds - 0.5 * LOG_2PI  # (k, B, C, A) pre-tanh Gaussian log-density terms
+    log_det = np.log1p(-np.tanh(u) ** 2)  # log |d tanh(u) / du|
+    if log_prob == "tanh":
+        log_pi = (gauss - log_det).sum(-1)  # (k, B, C)
+    else:
+        log_pi = gauss.sum(-1)
+        log_pi[0, :, -1] -= log_det[0, :, -1].sum(-1)
     q = (CONST[:, None, None, None] + np.einsum("bd,hd->hb", OBS, COEF[:, :4])[:, None, :, None]
          + np.einsum("kbca,ha->hkbc", a, COEF[:, 4:]))  # (heads, k, B, C)
     q = q.max(0) if reduce == "max" else q.min(0)
@@ -98,12 +107,10 @@ def hand_regularizer(eps, beta1, beta2, *, reduce="max", alpha=ALPHA, kl="target
     return {"reg": float((w * kl_val).mean()), "g": g, "ea": ea, "v": v, "w": w, "kl": kl_val, "score": score}
 
 
-def _config(**kw) -> CUPConfig:
-    cfg = CUPConfig(kl_start=0, **kw)  # the paper's beta1, beta2, k and head reduction: the defaults
-    if hasattr(cfg, "score_log_prob"):
-        cfg = dataclasses.replace(cfg, score_log_prob="tanh")  # the paper's exact log pi in Eq. (7)
-    # the exact values are fp32 arithmetic; the bf16 scoring pass (auto picks it where it is fast) is checked below
-    return dataclasses.replace(cfg, score_precision="fp32")
+def _config(log_prob: str = "tanh", **kw) -> CUPConfig:
+    # the paper's beta1, beta2, k and head reduction: the defaults; "tanh": the paper's exact log pi in Eq. (7).
+    # The exact values are fp32 arithmetic; the bf16 scoring pass (auto picks it where it is fast) is checked below.
+    return CUPConfig(kl_start=0, score_log_prob=log_prob, score_precision="fp32", **kw)
 
 
 def _learner(cfg: CUPConfig | None = None) -> CUPLearner:
@@ -151,16 +158,20 @@ def test_the_linear_critic_is_exactly_affine():
     torch.testing.assert_close(q(x[:, :4], x[:, 4:]), expected, rtol=1e-5, atol=2e-4)
 
 
-def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch):
-    learner = _learner()
+@pytest.mark.parametrize("log_prob", ["tanh", "gaussian"])
+def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch, log_prob):
+    learner = _learner(_config(log_prob))
     cfg = learner.cup
     reg, info, eps = _run(learner, monkeypatch)
-    hand = hand_regularizer(eps, cfg.beta1, cfg.beta2)
+    hand = hand_regularizer(eps, cfg.beta1, cfg.beta2, log_prob=log_prob)
 
-    # the case exercises every branch (a property of the case, checked on the hand computation)
-    assert hand["g"].tolist() == [0, 1, 0, 2]
-    clipped = hand["ea"] > cfg.beta2 * np.abs(hand["v"])
-    assert clipped.tolist() == [True, True, False, False] and hand["v"][0] < 0
+    if log_prob == "tanh":  # the case exercises every branch (a property of the case, checked on the hand computation)
+        assert hand["g"].tolist() == [0, 1, 0, 2]
+        clipped = hand["ea"] > cfg.beta2 * np.abs(hand["v"])
+        assert clipped.tolist() == [True, True, False, False] and hand["v"][0] < 0
+    else:  # the authors' log pi moves the value far outside the tolerance below: the setting reaches the learner
+        tanh = hand_regularizer(eps, cfg.beta1, cfg.beta2)["reg"]
+        assert abs(hand["reg"] - tanh) > 0.02 * abs(tanh)
     top2 = np.sort(hand["score"], 1)[:, -2:]
     assert (top2[:, 1] - top2[:, 0] > 0.1).all(), "the argmax must not hang on float32 rounding"
 
@@ -172,9 +183,10 @@ def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch):
     for i, name in enumerate(learner.candidate_names):
         assert float(info[f"cup/select/{name}"]) == pytest.approx(float(np.mean(hand["g"] == i)))
 
-    # each slip moves the value far outside the tolerance above
+    # each slip moves the value far outside the tolerance above (the case was built for the paper's log pi;
+    # under the authors' there alpha moves it by only 1.5%, so the list is checked on "tanh")
     for wrong in ({"kl": "guidance||target"}, {"reduce": "min"}, {"alpha": 0.0}, {"v_from": "guidance"},
-                  {"beta1": 20.0}, {"beta2": 1e-3}):
+                  {"beta1": 20.0}, {"beta2": 1e-3}) if log_prob == "tanh" else ():
         kw = {"beta1": cfg.beta1, "beta2": cfg.beta2, **wrong}
         beta1, beta2 = kw.pop("beta1"), kw.pop("beta2")
         other = hand_regularizer(eps, beta1, beta2, **kw)["reg"]

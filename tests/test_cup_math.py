@@ -42,10 +42,36 @@ def test_kl_is_zero_for_identical_and_sums_over_dims():
     torch.testing.assert_close(gaussian_kl(m, ls, m + 1, ls), per_dim.sum(-1))
 
 
-def test_authors_kl_differs_from_the_true_kl():
-    """The authors' formula is kept as an option; it must not be mistaken for the real KL."""
-    m, ls = torch.zeros(1, 4), torch.full((1, 4), -1.0)
-    assert not torch.allclose(authors_kl(m, ls, m + 0.5, ls, 4), gaussian_kl(m, ls, m + 0.5, ls))
+def _authors_kl_by_hand(mp, lp, mq, lq, columns, *, log_var="log_std", squash=True, reduce="mean"):
+    """The authors' KL as it reads in their code, element by element in float64 Python: the diagonal-Gaussian
+    KL written for log-variances, 0.5 (lv_q - lv_p + (e^lv_p + (mu_p - mu_q)^2) / e^lv_q - 1), fed with the
+    LOG-STDS as lv and the tanh-SQUASHED means as mu (the stds stay pre-tanh), AVERAGED over action dims and
+    divided by the candidate columns. The keywords switch to the corrections, to show the case tells them apart."""
+    per_dim = []
+    for a, b, c, d in zip(mp, lp, mq, lq, strict=True):
+        mu_p, mu_q = (math.tanh(a), math.tanh(c)) if squash else (a, c)
+        lv_p, lv_q = (b, d) if log_var == "log_std" else (2 * b, 2 * d)
+        per_dim.append(0.5 * (lv_q - lv_p + (math.exp(lv_p) + (mu_p - mu_q) ** 2) / math.exp(lv_q) - 1.0))
+    total = sum(per_dim) if reduce == "sum" else sum(per_dim) / len(per_dim)
+    return total / columns
+
+
+def test_authors_kl_is_their_formula_by_hand():
+    """authors_kl equals an independent hand computation of the authors' formula (FACTS: log-std where the
+    log-variance belongs, tanh means with pre-tanh stds, averaged over dims and over the C candidate columns),
+    on a case where each of those choices moves the value, and it is not the true KL."""
+    mp, lp = [0.3, -1.7, 2.4, 0.9], [-0.4, 0.6, -1.3, 0.2]  # means past tanh's linear range, distinct stds
+    mq, lq = [-0.8, 0.5, 1.1, 0.9], [0.3, -0.9, -0.2, -1.1]
+    columns = 4
+    got = authors_kl(*(torch.tensor([v], dtype=torch.float64) for v in (mp, lp, mq, lq)), columns)
+    hand = _authors_kl_by_hand(mp, lp, mq, lq, columns)
+    assert got.shape == (1,)
+    assert float(got) == pytest.approx(hand, rel=1e-12)
+    for fix in ({"log_var": "2 log_std"}, {"squash": False}, {"reduce": "sum"}):
+        assert abs(_authors_kl_by_hand(mp, lp, mq, lq, columns, **fix) - hand) > 0.1 * abs(hand), fix
+    assert abs(_authors_kl_by_hand(mp, lp, mq, lq, 1) - hand) > 0.1 * abs(hand)  # the 1/C
+    true = gaussian_kl(*(torch.tensor(v, dtype=torch.float64) for v in (mp, lp, mq, lq)))
+    assert abs(float(true) - hand) > 0.1 * float(true)
 
 
 class PeakCritic(nn.Module):
