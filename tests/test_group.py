@@ -153,18 +153,30 @@ def test_the_stacked_update_is_the_one_run_update(algo):
 
 
 def test_runs_do_not_leak_into_each_other():
-    """Gradient isolation: changing run 1's batch leaves run 0's update bit-identical."""
+    """Gradient isolation: changing run 1's batch leaves run 0's update bit-identical, while the update does
+    move run 0's actor and critic, and the change does reach run 1 (so the equality is not an update that
+    did nothing, or one that ignored the rewards)."""
     sac = SACConfig(hidden=(16,), batch_size=32, precision="fp32")
     batch = {k: torch.stack([v, v]) for k, v in _batch(5, 2).items()}
     other = {k: v.clone() for k, v in batch.items()}
     other["reward"][1] += 100.0
+
+    def params(group, run):  # (actor's, critic's) slices of run `run`
+        return ([p.detach()[run].clone() for p in group.actor.parameters()],
+                [p.detach()[run].clone() for p in group.critic.parameters()])
+
     results = []
     for b in (batch, other):
         group = GroupSAC([0, 1], 5, 2, sac)
+        before = params(group, 0)
         group.update(b)
-        results.append([p.detach()[0].clone() for p in group.actor.parameters()]
-                       + [p.detach()[0].clone() for p in group.critic.parameters()])
-    assert all(torch.equal(a, b) for a, b in zip(*results, strict=True))
+        after = params(group, 0)
+        for module, old, new in zip(("actor", "critic"), before, after, strict=True):
+            assert not all(torch.equal(x, y) for x, y in zip(old, new, strict=True)), f"run 0's {module} did not move"
+        results.append((after, params(group, 1)))
+    (run0, run1), (run0_other, run1_other) = results
+    assert all(torch.equal(a, b) for a, b in zip(run0[0] + run0[1], run0_other[0] + run0_other[1], strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(run1[1], run1_other[1], strict=True)), "run 1 ignored its reward"
 
 
 @pytest.mark.parametrize("chunk_bytes", [1, 2 * 2 * 24 * 16 * 4, 1 << 30])  # 1 run, 2 runs, all
