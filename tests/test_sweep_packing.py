@@ -44,8 +44,27 @@ def test_the_group_size_probe_times_the_runs_shapes(monkeypatch):
     from cuprl.training import group
 
     cfg = _spec(Path("/nonexistent"), "cup", 0).config
+    timed: dict[int, list[float]] = {}
+    real = group._time_update
+
+    def spy(learner, batch):  # the real timing, and what it timed: the run's own shapes, `size` runs stacked
+        assert batch["obs"].shape == (learner.runs, cfg.sac.batch_size, 4) and batch["action"].shape[-1] == 2
+        assert [tuple(p.shape[1:]) for p in learner.actor.parameters()][:2] == [(4, 8), (1, 8)]  # hidden (8,)
+        assert "source_mean" in batch  # CUP's update (the sources' stored outputs), not SAC's
+        timed.setdefault(learner.runs, []).append(real(learner, batch))
+        return timed[learner.runs][-1]
+
+    group._probe.cache_clear()
+    monkeypatch.setattr(group, "_time_update", spy)
     size, seconds = group.best_group_size(cfg, 4, 2, max_size=3)
-    assert size in (1, 2, 3) and sorted(seconds) == [1, 2, 3] and all(v > 0 for v in seconds.values())
+    assert sorted(timed) == sorted(seconds) == [1, 2, 3]
+    assert seconds == {n: min(t) / n for n, t in timed.items()}  # seconds per run-update, the best of its tries
+    expected = 1  # the rule, by hand: the largest size faster per run than every smaller choice by the margin
+    for n in (2, 3):
+        if seconds[n] * group.PROBE_MARGIN <= seconds[expected]:
+            expected = n
+    assert size == expected
+    monkeypatch.undo()
     # the choice: the largest size that beats every smaller one by the margin
     group._probe.cache_clear()
     per_group = {1: 1.0, 2: 1.2, 3: 1.7}  # seconds per update of the whole group: 1.0, 0.6, 0.57 per run
