@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.sources import RandomSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.loop import train
 from cuprl.training.rundir import read_metrics
 

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.sources import RandomSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.group import GroupTrainer
 from cuprl.training.rundir import read_metrics
 

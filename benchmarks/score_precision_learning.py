@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.experiments.verdict import compare
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.loop import train
 from cuprl.training.rundir import read_metrics
 

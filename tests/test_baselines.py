@@ -10,7 +10,6 @@ from doubles import ConstSource
 from torch import nn
 
 from cuprl.config import MultipolarConfig, PTFConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.errors import CuprlError
 from cuprl.learners.cup import gaussian_kl
 from cuprl.learners.multipolar import MultipolarLearner, aggregate, load_multipolar_policy
@@ -26,6 +25,7 @@ from cuprl.learners.ptf import (
 from cuprl.policies.export import load_policy
 from cuprl.sources import RandomSource
 from cuprl.sources.base import SourcePolicy
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.loop import Trainer, train
 from cuprl.training.rundir import latest_checkpoint, read_metrics
 

@@ -3,7 +3,7 @@
 import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import Trainer, train
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_metrics

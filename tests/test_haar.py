@@ -12,7 +12,6 @@ from doubles import ConstSource
 from torch import nn
 
 from cuprl.config import HAARConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.learners.haar import (
     HAARLearner,
     HierarchicalPolicy,
@@ -25,6 +24,7 @@ from cuprl.learners.haar import (
 )
 from cuprl.policies.export import load_policy
 from cuprl.sources import RandomSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.loop import Trainer, train
 from cuprl.training.rundir import latest_checkpoint, read_metrics
 

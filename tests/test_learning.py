@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.sources import RandomSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.group import GroupTrainer
 from cuprl.training.loop import train
 from cuprl.training.rundir import read_metrics

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from cuprl.config import MAMBAConfig, TrainConfig, from_dict, to_dict
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.learners import ALGOS, SOURCE_ALGOS, make_learner
 from cuprl.learners.mamba import (
     MAMBALearner,
@@ -22,6 +21,7 @@ from cuprl.learners.mamba import (
 from cuprl.policies.export import load_policy
 from cuprl.policies.networks import tanh_gaussian_log_prob
 from cuprl.sources import RandomSource
+from cuprl.sources.toy import GoToGoalSource
 from cuprl.training.loop import train
 from cuprl.training.onpolicy import LEARNER, OnPolicyTrainer, segment_ends, split_batch
 from cuprl.training.rundir import latest_checkpoint, read_metrics

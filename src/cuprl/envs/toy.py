@@ -5,9 +5,9 @@ episode; obs = (position, goal), action = velocity in [-1, 1]^2 (step 0.1), 50 s
 `cuprl/PointGoal-v0` has a dense reward (-distance). `cuprl/PointGoalSparse-v0` pays
 10 * max(0, 1 - distance / reward_radius) (Meta-World's 0-10 scale), nothing farther than
 `reward_radius` (0.25) from the goal, so undirected exploration finds reward only now and then:
-a policy that "goes to the goal" is a useful CUP source there (`GoToGoalSource`), a random one
-is not. Both ids are registered by cuprl.envs.factory (by name, so that importing the factory does not
-import this module and torch with it).
+a policy that "goes to the goal" is a useful CUP source there (`cuprl.sources.toy.GoToGoalSource`), a
+random one is not. Both ids are registered by cuprl.envs.factory (by name, so that importing the factory does not
+import this module).
 """
 
 from __future__ import annotations
@@ -16,9 +16,6 @@ import math
 
 import gymnasium as gym
 import numpy as np
-import torch
-
-from cuprl.sources.base import SourcePolicy
 
 GOAL_RADIUS = 0.1
 STEP = 0.1
@@ -51,20 +48,3 @@ class PointGoalEnv(gym.Env):
         success = dist < GOAL_RADIUS
         reward = 10.0 * max(0.0, 1.0 - dist / self.reward_radius) if self.sparse else -dist
         return self._obs(), reward, False, False, {"success": float(success)}
-
-
-class GoToGoalSource(SourcePolicy):
-    """A scripted PointGoal controller (head straight for the goal) as a Gaussian source.
-
-    The action is kept inside +-0.9: a mean at the tanh saturation would make the squashed density
-    extremely peaked, and CUP's score (Q - alpha * log pi) would then all but rule the source out.
-    """
-
-    def __init__(self, std: float = 0.3, name: str = "go-to-goal"):
-        self.std, self.name = std, name
-        self.observation_dim, self.action_dim = 4, 2
-
-    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        direction = ((obs[:, 2:] - obs[:, :2]) / STEP).clamp(-0.9, 0.9)
-        mean = torch.atanh(direction)
-        return mean, torch.full_like(mean, math.log(self.std))
