@@ -12,7 +12,8 @@ What it reruns, with the inputs each results README names:
 - pooled reports of two seed groups that ran the same settings (every config.json field but the seed
   equal): the demo's seeds 0-2 and 3-5 at 20k, 37.5k and 40k env steps;
 - the demo's verdict at 35k, 37.5k and 40k from the 40k runs (demo_hammer_40k/verdict_by_budget.md);
-- benchmarks/return_comparison.py's tables.
+- benchmarks/return_comparison.py's tables;
+- score_precision_hammer/comparison.json (bf16 against fp32 scoring, the comparison step only).
 Paths are relative to the repository root, so the reports name their inputs that way.
 """
 
@@ -203,6 +204,11 @@ def main() -> None:
     for inputs, out in RETURNS:
         if wanted(out):
             returns(inputs, out)
+    if wanted(f"{R}/score_precision_hammer"):  # bf16 against fp32 scoring: the comparison only, no training
+        cmd = [sys.executable, "benchmarks/score_precision_hammer.py", "--out", f"{R}/score_precision_hammer",
+               "--compare", f"{R}/demo_amd/runs/demo"]
+        print(" ".join(cmd[1:]), flush=True)
+        subprocess.run(cmd, check=True)
     leftover = [str(p) for p in Path(R).rglob("report.md") if re.search(r"\[95% CI [^\]]*\], P\(", p.read_text())]
     if leftover:
         print("reports still in the old format:", *leftover, sep="\n  ")
