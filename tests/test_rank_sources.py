@@ -36,15 +36,45 @@ def ranked(tmp_path_factory):
     return ranking, out, lines
 
 
+def _check_critic_view_against_the_run(ranking, out):
+    """cup_select: each source's selection share in the short run's metrics.csv, averaged over the last quarter
+    of the rows after the KL start (the shares of sources and target sum to 1); cup_ea: the mean of its column
+    in ea_along_episode.csv; action_distance: mean over the states the source visits alone (the same
+    evaluation episodes, replayed) of the RMS per action dim of tanh(source mean) - tanh(run's final mean)."""
+    import numpy as np
+    import torch
+
+    from cuprl.policies.export import load_policy
+
+    with (out / "cup_run" / "metrics.csv").open() as f:
+        logged = [r for r in csv.DictReader(f) if r.get("cup/select/target")]
+    after = [r for r in logged if float(r["step"]) > toy_base().cup.kl_start]
+    last = after[-max(1, math.ceil(len(after) * rs.LAST_FRACTION)):]
+    assert last and sum(ranking.cup.select.values()) == pytest.approx(1.0)
+    with (out / "ea_along_episode.csv").open() as f:
+        episode = list(csv.DictReader(f))
+    actor, _ = load_policy(out / "cup_run")
+    by_name = {s.name: s for s in toy_sources()}
+    assert sorted(by_name) == sorted(r.source for r in ranking.rows)
+    for r in ranking.rows:
+        src = by_name[r.source]
+        assert r.cup_select == pytest.approx(np.mean([float(x[f"cup/select/{r.source}"]) for x in last])), r.source
+        assert r.cup_ea == pytest.approx(np.mean([float(x[f"ea/{r.source}"]) for x in episode])), r.source
+        states = rs.act_alone(src, TOY, 1, 4, record_states=True).states
+        with torch.no_grad():
+            mine = np.tanh(src.distribution(torch.as_tensor(states))[0].double().numpy())
+            theirs = np.tanh(actor(torch.as_tensor(states))[0].double().numpy())
+        assert r.action_distance == pytest.approx(np.sqrt(((mine - theirs) ** 2).mean(1)).mean(), rel=1e-5), r.source
+
+
 def test_good_source_ranks_first_and_the_report_is_written(ranked):
     ranking, out, lines = ranked
     first, last = ranking.rows
     assert (first.source, first.rank_alone, last.source) == ("go-to-goal", 1, "corner")
     assert first.success_alone == 1.0 and last.success_alone == 0.0
     assert first.return_alone > last.return_alone and math.isfinite(first.return_sampled)
-    # the critic's view and the distance from the short run's policy were all measured
-    for r in ranking.rows:
-        assert 0.0 <= r.cup_select <= 1.0 and math.isfinite(r.cup_ea) and 0.0 <= r.action_distance <= 2.0
+    # the critic's view and the distance from the short run's policy, recomputed from the run's own files
+    _check_critic_view_against_the_run(ranking, out)
     assert ranking.target_alone is not None and ranking.recommendation.startswith("reuse go-to-goal")
     with (out / "ranking.csv").open() as f:
         reader = csv.DictReader(f)
