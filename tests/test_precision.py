@@ -107,12 +107,23 @@ def test_learners_built_directly_resolve_auto(monkeypatch):
 
 
 def test_real_probe_on_this_machine():
-    """The real capability check and timing run, and give a valid answer with its reason."""
-    value, record = precision.auto_precision("score", torch.device("cpu"), 43, (32,), 256)
-    assert value in ("fp32", "bf16") and record["how"]
+    """The real capability check and timing run, and their answer follows from what they found: no bf16
+    instructions in /proc/cpuinfo's flags means no fast bf16 (emulated); then fp32 with that reason and no
+    timing; with them, bf16 exactly when the recorded timings show the needed speed-up."""
     hw, why = precision.bf16_hardware(torch.device("cpu"))
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = {f for line in (cpuinfo.read_text().splitlines() if cpuinfo.exists() else [])
+             if line.startswith("flags") for f in line.split(":", 1)[1].split()}
+    if flags and not flags & {"amx_tile", "amx_bf16", "avx512_bf16"}:
+        assert not hw, why  # torch must not claim instructions the CPU does not list
+    value, record = precision.auto_precision("score", torch.device("cpu"), 43, (32,), 256)
+    assert record["value"] == value and why in record["how"]
     if not hw:
-        assert value == "fp32" and why in record["how"]
+        assert value == "fp32" and "seconds" not in record  # emulated bf16 is never timed
+    else:
+        s = record["seconds"]
+        assert s["fp32"] > 0 and s["bf16"] > 0
+        assert value == ("bf16" if s["bf16"] * precision.SPEEDUP_NEEDED <= s["fp32"] else "fp32"), record
 
 
 # ----- issue 28: one decision per machine, SAC's networks in fp32, the probe off the run's generator ----------
