@@ -78,32 +78,18 @@ def main(argv: Sequence[str]) -> int:
     return run(parse(ExperimentArgs, argv, "cuprl experiment"))
 
 
-# env steps/s of SAC on the 2-core reference CPU (one torch thread, a load of ~2-3; cpu: 0.5 updates per
-# transition, benchmarks/results/preset_learning/timing.json), and each method's time per env step
-# relative to SAC: docs/experiments.md "Cost per run"
-SAC_STEPS_PER_S = {("cpu", "fp32"): 150.0, ("paper", "fp32"): 21.0, ("paper", "bf16"): 34.0, ("cpu", "bf16"): 150.0}
+# The reference tables (cuprl.experiments.sweep_scheduler), used only where this machine has no measurement.
 COST_VS_SAC = {m.name: m.cost_vs_sac for m in METHODS.values()}
 
 
-# run-updates per second of S seeds stacked in one process relative to one run per process, at the cpu preset
-# on a 2-core AMD EPYC (AVX2; benchmarks/results/group_speed/, the stacked update alone); sizes between use the
-# largest measured size below them. Not measured on the AMX Xeon the rates above come from.
-GROUP_SPEEDUP = {"sac": {1: 1.0, 2: 1.40, 3: 1.34, 4: 1.14, 6: 1.17, 8: 1.38, 12: 1.49},
-                 "cup": {1: 1.0, 2: 1.06, 3: 1.06, 4: 1.04, 6: 1.07, 8: 1.09, 12: 1.12}}
-
-
-def group_speedup(algo: str, size: int) -> float:
-    table = GROUP_SPEEDUP.get(algo, {1: 1.0})
-    return table[max(s for s in table if s <= max(size, 1))]
-
-
 def estimate_line(planned, workers: int | None) -> str:
-    """A rough wall-clock estimate of the runs still to train (new ones, and the rest of resumed ones), packed
-    into jobs as the sweep packs them (seeds of one config in one process)."""
+    """The expected wall-clock time of the runs still to train (new ones, and the rest of resumed ones), packed
+    into jobs as the sweep packs them (`sweep_scheduler.plan_jobs`): each job's seconds from this machine's own
+    probe (its env step and stacked update, measured once per machine and cached), else from the reference
+    tables; the line says which."""
     import os
 
-    from cuprl.experiments.sweep_scheduler import pack_jobs
-    from cuprl.training.rundir import latest_checkpoint
+    from cuprl.experiments.sweep_scheduler import plan_jobs
 
     if workers:
         cores = workers
@@ -112,23 +98,16 @@ def estimate_line(planned, workers: int | None) -> str:
     todo = {spec.key: spec for spec, state in planned if state in ("new", "resume")}
     if not todo:
         return "estimated time: nothing left to train"
-    seconds = 0.0
-    jobs = pack_jobs(todo, list(todo), cores)
-    for job in jobs:
-        job_seconds = 0.0
-        for key in job:
-            c = todo[key].config
-            ckpt = latest_checkpoint(todo[key].run_dir) if todo[key].run_dir.is_dir() else None
-            done = int(ckpt.stem.split("_")[1]) if ckpt is not None else 0
-            precision = c.sac.precision.replace("auto", "fp32")  # the rates were measured in fp32 and bf16
-            rate = SAC_STEPS_PER_S.get((c.preset, precision), 150.0) / COST_VS_SAC.get(c.algo, 1.0)
-            job_seconds += max(c.steps - done, 0) / rate
-        seconds += job_seconds / group_speedup(todo[job[0]].config.algo, len(job))
-    hours = seconds / 3600
-    at_once = min(cores, len(jobs))
-    return (f"estimated time: ~{hours:.1f} core-hours for {len(todo)} run(s) in {len(jobs)} process(es), "
-            f"~{hours / max(at_once, 1):.1f} h wall with {at_once} at once (CPU rates of docs/experiments.md, "
-            "2-core reference machine; more sources cost more; GPUs not measured)")
+    packing = plan_jobs(todo, list(todo), cores)
+    hours = packing.core_s / 3600
+    at_once = min(cores, len(packing.jobs))
+    where = ("measured on this machine: its env step and stacked update, cached per machine"
+             if packing.source == "this machine's probe" else
+             f"{packing.source}: the reference tables of docs/experiments.md, a 2-core reference machine")
+    return (f"estimated time: ~{hours:.1f} core-hours for {len(todo)} run(s) in {len(packing.jobs)} process(es), "
+            f"~{packing.wall_s / 3600:.1f} h wall with {at_once} at once, per-core loads "
+            f"{', '.join(f'{x / 3600:.1f}' for x in packing.loads)} h (costs {where}; more sources cost more; "
+            "GPUs not measured)")
 
 
 def _split(value: str | None) -> list[str] | None:

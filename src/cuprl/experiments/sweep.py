@@ -32,7 +32,7 @@ from cuprl.experiments.sweep_backends import (
     require_ray,
 )
 from cuprl.experiments.sweep_display import SweepDisplay, eta_line
-from cuprl.experiments.sweep_scheduler import pack_jobs, schedule
+from cuprl.experiments.sweep_scheduler import Packing, pack_jobs, plan_jobs, schedule
 from cuprl.experiments.sweep_state import (
     EXPERIMENT_FILE,
     FINAL_STATES,
@@ -55,7 +55,8 @@ if TYPE_CHECKING:
 __all__ = [
     "EXPERIMENT_FILE", "FINAL_STATES", "STATUS_FILE", "Backend", "LocalBackend", "ProgressFn", "RayBackend",
     "SweepSummary", "config_conflict", "default_workers", "eta_line", "execute_job", "execute_run", "finished_steps",
-    "lock_run_dir", "pack_jobs", "plan", "run_state", "run_sweep", "stale_status", "sweep_root",
+    "lock_run_dir", "pack_jobs", "plan", "plan_jobs", "resolve_once", "run_state", "run_sweep", "stale_status",
+    "sweep_root",
 ]
 
 
@@ -72,8 +73,12 @@ def run_sweep(
 ) -> SweepSummary:
     """Train every run not finished yet; returns when all are done or failed.
 
-    `pack`: runs that differ only in their seed train together in one process, their networks stacked
-    (`sweep_scheduler.pack_jobs`); False gives every run a process of its own.
+    `pack`: runs that differ only in their seed train together in one process, their networks stacked,
+    cut into jobs by their cost on this machine so that no core idles while work is pending
+    (`sweep_scheduler.plan_jobs`); False gives every run a process of its own.
+
+    Every `auto` precision is resolved here, once (`resolve_once`), and handed to the workers as an explicit
+    value, so the runs of one sweep never mix precisions.
 
     Finished runs are skipped, interrupted ones resumed, and each failure is recorded in
     OUT/<experiment>/sweep_status.json (with its error) while the other runs continue.
@@ -105,15 +110,74 @@ def run_sweep(
         return summary
     if gpus_per_run is None:
         gpus_per_run = 1.0 if runs[0].config.device.startswith("cuda") else 0.0
+    specs, decided = resolve_once(specs, todo)
     be = make_backend(backend, workers, address, gpus_per_run, ea)
+    be.extra_meta = {key: {"precision": record} for key, record in decided.items()}  # config.json's reason
     display.starting(experiment, root, summary, be)
-    packing: dict[str, int] = {}
-    jobs = pack_jobs(specs, todo, workers or default_workers(), record=packing) if pack else list(todo)
-    if packing:  # how many seeds share a process, as this machine measured it (training.group.best_group_size)
-        summary.meta["seeds_per_process"] = packing
+    if decided:
+        summary.meta["precision"] = _precision_summary(decided)
+        display.precision(summary.meta["precision"])
+    jobs: list = list(todo)
+    if pack:
+        packing = plan_jobs(specs, todo, workers or default_workers())
+        jobs = packing.jobs
+        if packing.record:  # how many seeds share a process, chosen by their cost on this machine
+            summary.meta["seeds_per_process"] = packing.record
+            display.packing(packing.record)
+        summary.meta["expected"] = _expected(packing)
         summary.write()
-        display.packing(packing)
+        display.expected_from_probe(packing)
     with display:
         schedule(summary, specs, jobs, be, display)
     display.ended(experiment, summary)
     return summary
+
+
+def resolve_once(specs: dict[str, RunSpec], todo: Sequence[str]) -> tuple[dict[str, RunSpec], dict[str, dict]]:
+    """`specs` with every `auto` precision of the runs to train resolved here, in the driver, once per distinct
+    config (cuprl.precision: the per-machine cache), and set explicitly in the configs the workers get; and,
+    per run, the driver's records (for config.json). A run with a saved config.json keeps `auto`: a resume
+    takes its saved value, so a run never changes precision midway."""
+    import dataclasses
+
+    from cuprl.experiments.sweep_scheduler import _spec_of
+    from cuprl.precision import resolve_precision
+
+    out, records = dict(specs), {}
+    seen: dict[tuple, tuple] = {}
+    for key in todo:
+        spec = specs[key]
+        cfg = spec.config
+        if "auto" not in (cfg.sac.precision, cfg.cup.score_precision) or (spec.run_dir / "config.json").exists():
+            continue
+        try:
+            env = _spec_of(cfg.task)
+        except Exception:  # a task the driver cannot make: the worker resolves (and fails there, with its error)
+            continue
+        shape = (cfg.task, cfg.algo, cfg.device, cfg.sac.precision, cfg.cup.score_precision, tuple(cfg.sac.hidden),
+                 cfg.sac.batch_size, cfg.cup.num_samples, len(cfg.source_specs()))
+        if shape not in seen:
+            resolved, record = resolve_precision(cfg, env.observation_dim, env.action_dim)
+            seen[shape] = (resolved.sac.precision, resolved.cup.score_precision, record)
+        sac_p, score_p, record = seen[shape]
+        was = {"sac.precision": cfg.sac.precision, "cup.score_precision": cfg.cup.score_precision}
+        out[key] = dataclasses.replace(spec, config=dataclasses.replace(
+            cfg, sac=dataclasses.replace(cfg.sac, precision=sac_p),
+            cup=dataclasses.replace(cfg.cup, score_precision=score_p)))
+        records[key] = {k: r for k, r in record.items() if was.get(k) == "auto"}
+    return out, records
+
+
+def _precision_summary(decided: dict[str, dict]) -> dict[str, str]:
+    """Per setting, the values the driver gave the runs (one value each, unless the configs differ)."""
+    values: dict[str, set[str]] = {}
+    for record in decided.values():
+        for name, r in record.items():
+            values.setdefault(name, set()).add(f"{r['value']} ({r['how']})")
+    return {name: "; ".join(sorted(v)) for name, v in values.items()}
+
+
+def _expected(packing: Packing) -> dict:
+    return {"wall_s": round(packing.wall_s, 1), "core_s": round(packing.core_s, 1),
+            "loads_s": [round(x, 1) for x in packing.loads], "source": packing.source,
+            "jobs": [[len(j), round(s, 1)] for j, s in zip(packing.jobs, packing.seconds, strict=True)]}

@@ -38,6 +38,7 @@ class Backend(Protocol):
 
     name: str
     capacity: int  # jobs at once
+    extra_meta: dict[str, dict]  # run key -> what the driver adds to its meta (the precision it decided)
 
     def submit(self, job: list[RunSpec]) -> None: ...
 
@@ -58,6 +59,10 @@ def make_backend(name: str, workers: int | None = None, address: str | None = No
     if name == "ray":
         return RayBackend(address, workers, gpus_per_run, ea)
     raise CuprlError(f"unknown backend {name!r}; choose local or ray")
+
+
+def _metas(job: list[RunSpec], extra: dict[str, dict]) -> list[dict]:
+    return [{**s.meta(), **extra.get(s.key, {})} for s in job]
 
 
 # ----- local: one spawned process per run ---------------------------------------------------------
@@ -108,10 +113,11 @@ class LocalBackend:
         self.waiting: dict[tuple[str, ...], set[str]] = {}  # the keys of each job without a result yet
         self.dead_since: dict[tuple[str, ...], float] = {}
         self.ea = ea
+        self.extra_meta: dict[str, dict] = {}
 
     def submit(self, job: list[RunSpec]) -> None:
         keys = tuple(spec.key for spec in job)
-        p = self.ctx.Process(target=_local_child, args=([to_dict(s.config) for s in job], [s.meta() for s in job],
+        p = self.ctx.Process(target=_local_child, args=([to_dict(s.config) for s in job], _metas(job, self.extra_meta),
                                                          list(keys), self.queue, self.ea, os.getpid()),
                              name=f"cuprl-{keys[0]}" + (f"+{len(keys) - 1}" if len(keys) > 1 else ""))
         p.start()
@@ -229,9 +235,10 @@ class RayBackend:
         self.fn = ray.remote(_ray_run).options(num_cpus=1, num_gpus=gpus_per_run, max_retries=0)
         self.refs: dict[Any, str] = {}
         self.ea = ea
+        self.extra_meta: dict[str, dict] = {}
 
     def submit(self, job: list[RunSpec]) -> None:
-        ref = self.fn.remote([to_dict(s.config) for s in job], [s.meta() for s in job], [s.key for s in job],
+        ref = self.fn.remote([to_dict(s.config) for s in job], _metas(job, self.extra_meta), [s.key for s in job],
                              self.board, self.ea)
         self.refs[ref] = [s.key for s in job]
 

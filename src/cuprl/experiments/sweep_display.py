@@ -65,6 +65,20 @@ class SweepDisplay:
         self._print(f"seeds per process (stacked networks; the size this machine trains fastest): {shown}",
                     markup=False)
 
+    def precision(self, values: dict[str, str]) -> None:
+        shown = "; ".join(f"{k} = {v}" for k, v in values.items())
+        self._print(f"precision, decided once for every run: {shown}", markup=False)
+
+    def expected_from_probe(self, packing: Any) -> None:
+        """The schedule's expected wall time before anything trains: each job's seconds from this machine's
+        probe (or the reference table, where there is none: the line says which), jobs longest first."""
+        if not packing.jobs:
+            return
+        loads = ", ".join(f"{x / 60:.0f}" for x in packing.loads)
+        self._print(f"expected: about {packing.wall_s / 60:.0f} min in all, {len(packing.jobs)} process(es) on "
+                    f"{min(packing.workers, len(packing.jobs))} core(s), per-core loads {loads} min (costs from "
+                    f"{packing.source})", markup=False)
+
     def ended(self, experiment: str, summary: SweepSummary) -> None:
         self._print(f"sweep {experiment}: {summary.count('done')} trained, {summary.count('skipped')} already "
                     f"finished, {summary.count('failed')} failed -> {summary.status_path}")

@@ -45,6 +45,7 @@ def execute_job(cfg_dicts: list[dict], metas: list[dict], keys: list[str], repor
     import torch
 
     from cuprl.policies.export import atomic_write_json
+    from cuprl.precision import decided_by_driver
     from cuprl.training.group import train_group
     from cuprl.training.loop import train
     from cuprl.training.rundir import hold_run_dir, latest_checkpoint
@@ -52,6 +53,8 @@ def execute_job(cfg_dicts: list[dict], metas: list[dict], keys: list[str], repor
     torch.set_num_threads(1)
     t0 = time.time()
     cfgs = [from_dict(d) for d in cfg_dicts]
+    metas = [dict(m) for m in metas]
+    decided = [m.pop("precision", None) for m in metas]  # the driver's choice (one per job: one config)
     outs: dict[str, dict[str, Any]] = {k: {"run_dir": str(c.run_dir or "")} for k, c in zip(keys, cfgs, strict=True)}
     lock = contextlib.ExitStack()  # the run directories' locks (the ones `train` takes), held to the end
     try:
@@ -68,12 +71,14 @@ def execute_job(cfg_dicts: list[dict], metas: list[dict], keys: list[str], repor
                 outs[key]["resumed"] = True
             if report is not None:
                 report(key, 0, None)
-        if len(cfgs) == 1:
-            progress = (lambda s, ev: report(keys[0], s, ev.get("success_rate"))) if report else None
-            results = [train(cfgs[0], on_progress=progress)]
-        else:
-            progress = [(lambda s, ev, k=k: report(k, s, ev.get("success_rate"))) for k in keys] if report else None
-            results = train_group(cfgs, on_progress=progress)
+        with decided_by_driver(decided[0]):  # config.json records the driver's reason, not "given"
+            if len(cfgs) == 1:
+                progress = (lambda s, ev: report(keys[0], s, ev.get("success_rate"))) if report else None
+                results = [train(cfgs[0], on_progress=progress)]
+            else:
+                progress = [(lambda s, ev, k=k: report(k, s, ev.get("success_rate"))) for k in keys] \
+                    if report else None
+                results = train_group(cfgs, on_progress=progress)
         for key, result in zip(keys, results, strict=True):
             outs[key].update(status="done", step=int(result["step"]), success=result.get("success_rate"),
                              wall_s=round(time.time() - t0, 2), group=len(keys))
