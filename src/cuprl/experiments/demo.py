@@ -99,7 +99,8 @@ def run_demo(demo: DemoConfig) -> Path:
     cup_cfg = next(r.config for r in runs if r.config.algo == "cup")
     console.print(f"cuprl demo: CUP vs SAC on {demo.target}, sources {', '.join(demo.sources)}, {demo.steps} env "
                   f"steps x seeds {demo.seed_list()}, evaluation every {demo.eval_every} steps, {demo.workers} "
-                  f"worker processes (each method's seeds stacked in one) -> {out}/", highlight=False)
+                  f"worker processes (a method's seeds stacked in processes cut by their cost on this machine, "
+                  f"longest first; the expected time below is from this machine's probe) -> {out}/", highlight=False)
     console.print(f"  CUP: {cup_settings(cup_cfg)}", highlight=False)
     t0 = time.time()
     summary = run_sweep(runs, workers=demo.workers, ea=True, console=console)
