@@ -1,17 +1,17 @@
 """Apply each one-line mutation to an exported copy of the repository, run the new test and the old one (from
 commit 28097d1, as tests/old_*.py in the copy), and restore the file. Never touches the checkout you work in.
 
-    rm -rf /tmp/mut && mkdir /tmp/mut && git archive HEAD | tar -x -C /tmp/mut
+    export MUT_ROOT=$(mktemp -d) && git archive HEAD | tar -x -C $MUT_ROOT
     for t in test_cli_errors test_precision test_cup_exact test_group test_cup_math test_rank_sources \\
-             test_sweep_packing; do git show 28097d1:tests/$t.py > /tmp/mut/tests/old_$t.py; done
-    MUT_ROOT=/tmp/mut python benchmarks/results/test_power/run_mutations.py [INDEX ...]
+             test_sweep_packing; do git show 28097d1:tests/$t.py > $MUT_ROOT/tests/old_$t.py; done
+    python benchmarks/results/test_power/run_mutations.py [INDEX ...]
 """
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(os.environ.get("MUT_ROOT", "/tmp/mut"))
+ROOT = Path(os.environ["MUT_ROOT"])  # the exported copy, never the working checkout
 MUTATIONS = [
     ("test_cli_errors.py::test_spec_help_names_exactly_the_kinds_that_are_accepted",
      "old_test_cli_errors.py::test_spec_help_copy_matches",
