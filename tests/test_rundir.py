@@ -12,8 +12,10 @@ from cuprl.training.loop import Trainer, prepare_run_dir
 from cuprl.training.rundir import (
     checkpoint_dir,
     checkpoints,
+    commit_run_dir,
     load_checkpoint,
     load_resumable_checkpoint,
+    release_run_dir_lock,
     save_checkpoint,
 )
 
@@ -73,6 +75,9 @@ def test_stale_temp_files_removed_on_resume(tmp_path):
     for p in (*stale, mine):
         p.write_bytes(b"partial")
     prepare_run_dir(tiny(d, resume=True, steps=450), d)
+    assert all(p.exists() for p in stale)  # the checks write nothing: a refused resume leaves them
+    commit_run_dir(d)  # the resume's first write, once every check passed
+    release_run_dir_lock(d)
     assert not any(p.exists() for p in stale) and mine.exists()
 
 

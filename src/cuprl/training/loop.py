@@ -123,7 +123,10 @@ class Trainer(RunSkeleton):
 
     def step_envs(self, obs_t: torch.Tensor, action: np.ndarray, extras: dict[str, torch.Tensor],
                   policy_acted: bool) -> None:
-        """Step the env copies with `action`, store the transitions with `extras` (and `observe_step`'s)."""
+        """Step the env copies with `action`, store the transitions with `extras` (and `observe_step`'s).
+        A non-finite action stops the run first (`check_action`): MuJoCo would warn on every step and write
+        MUJOCO_LOG.TXT into the current folder before the losses showed it."""
+        self.check_action(action)
         next_obs, reward, terminated, truncated, obs, finished = self.pool.step(action)
         extras.update(self.learner.observe_step(
             obs_t,
@@ -138,6 +141,12 @@ class Trainer(RunSkeleton):
         self.step += self.cfg.num_envs
         for ep in finished:
             self.recent_episodes.append({"return": ep.ret, "success": ep.success, "length": ep.length})
+
+    def check_action(self, action: np.ndarray) -> None:
+        """Stop with the non-finite one-line error (`stop_non_finite`: the environment's data, a source or
+        the learning rate named as the cause) if an action about to be stepped is NaN or infinite."""
+        if not np.isfinite(action).all():
+            self.stop_non_finite(["action"])
 
     def updates_due(self) -> int:
         """Gradient steps this iteration: none before the random phase ends (or the buffer holds a batch),

@@ -330,14 +330,18 @@ def release_run_dir_lock(d: Path) -> None:
 
 
 @contextlib.contextmanager
-def hold_run_dir(d: Path, take_now: bool | None = None) -> Iterator[None]:
+def hold_run_dir(d: Path, take_now: bool | None = None, make: bool = True) -> Iterator[None]:
     """Hold D's lock for the block (the library `train` and `cuprl train` run inside one), making D first
     if needed; every hold taken inside is let go at the end. A block that raises leaves no folder behind
     that it made and nothing but the lock file went into.
 
     The lock is taken at once when D is made here (or `take_now`); for a D that exists, the block only
     starts if no other process holds it, and the trainer takes it once its checks pass
-    (`prepare_run_dir`), so that a refused run leaves D exactly as it was, .lock included."""
+    (`commit_run_dir`), so that a refused run leaves D exactly as it was, .lock included.
+
+    `make=False` (a group of runs, cuprl.training.group): a missing D is not made here but by the trainer
+    once every run of the group passed its checks, so that a group refused for one run writes nothing in
+    the others' folders; a D made in the block and left holding at most its lock file is removed."""
     d = Path(d)
     _check_writable(d)
     made = []
@@ -345,21 +349,22 @@ def hold_run_dir(d: Path, take_now: bool | None = None) -> Iterator[None]:
     while not probe.exists():
         made.append(probe)
         probe = probe.parent
-    d.mkdir(parents=True, exist_ok=True)
+    if make or not made:
+        d.mkdir(parents=True, exist_ok=True)
     key = os.path.realpath(d)
     level = _HELD[key][1] if key in _HELD else 0
     ok = False
     try:
-        if made or take_now:
+        if made and make or take_now:
             acquire_run_dir_lock(d)
-        else:
+        elif not made:
             check_run_dir_free(d)
         yield
         ok = True
     finally:
         mine = key in _HELD and _HELD[key][1] > level
-        if not ok and mine and made and os.listdir(d) == [LOCK_FILE]:
-            (d / LOCK_FILE).unlink(missing_ok=True)
+        if not ok and mine and made and set(os.listdir(d)) <= {LOCK_FILE}:
+            (d / LOCK_FILE).unlink(missing_ok=True)  # while still held: no other process locks a file going away
         while key in _HELD and _HELD[key][1] > level:
             release_run_dir_lock(d)
         if not ok:
@@ -454,9 +459,9 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
     """Check `d` before anything is written: refuse to overwrite a run without --resume, to resume
     with changed settings (naming each; RESUMABLE_CHANGES may change), or to resume a run whose
     checkpoints are gone but whose results are there. Returns the saved config when resuming.
-    Creates nothing (the trainer's first write makes `d`), so a run refused later leaves no folder.
-    Refuses a folder another process is training (its lock, `hold_run_dir`); once every check passed,
-    takes the lock of an existing `d` for this process (released when the run ends).
+    Creates nothing and takes no lock (`commit_run_dir` does, once every start-up check passed), so a run
+    refused later leaves no folder and an existing one byte for byte as it was, .lock included.
+    Refuses a folder another process is training (its lock, `hold_run_dir`).
     `slack`: env steps a checkpoint may lag its due step (the trainer's collection unit; default
     cfg.num_envs)."""
     _check_writable(d)
@@ -467,8 +472,6 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
             f"run directory {d} already holds a run; pass --resume to continue it, or choose another --run-dir"
         )
     if not (cfg.resume and has_run):
-        if d.is_dir():
-            acquire_run_dir_lock(d)  # a new run's folder that does not exist yet is locked at its first write
         return None
     saved = read_config(d)["config"]
     diff = [(k, a, b) for k, a, b in config_differences(to_dict(cfg), saved) if k not in RESUMABLE_CHANGES]
@@ -482,9 +485,16 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
         )
     if latest_checkpoint(d) is None:
         _refuse_resume_without_checkpoint(cfg, d, saved, cfg.num_envs if slack is None else slack)
-    acquire_run_dir_lock(d)  # held until the run ends (RunSkeleton.run), before anything is changed
-    _remove_stale_temp_files(d)
     return saved
+
+
+def commit_run_dir(d: Path) -> None:
+    """The first write of a run whose every start-up check passed: make `d`, take its lock for this process
+    (held until the run ends: RunSkeleton.finish, or the enclosing `hold_run_dir`) and remove the temp files
+    of writes a kill interrupted."""
+    Path(d).mkdir(parents=True, exist_ok=True)
+    acquire_run_dir_lock(d)
+    _remove_stale_temp_files(d)
 
 
 def _refuse_resume_without_checkpoint(cfg: TrainConfig, d: Path, saved: dict, slack: int) -> None:

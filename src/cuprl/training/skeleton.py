@@ -36,12 +36,14 @@ from cuprl.training.evaluate import Evaluator
 from cuprl.training.rundir import (
     MetricsCSV,
     check_resume_steps,
+    commit_run_dir,
     config_differences,  # noqa: F401  (re-exported for older imports)
     default_run_dir,
     flatten_config,
     latest_checkpoint,
     load_resumable_checkpoint,
     prepare_run_dir,
+    read_config,
     resume_record,
     save_checkpoint,
     write_config,
@@ -81,6 +83,20 @@ def apply_resumable_changes(trainer: Any, saved: dict | None) -> None:
         trainer.next_checkpoint = (trainer.step // every + 1) * every
     while trainer.next_checkpoint <= trainer.step:  # written by older versions: the restored step itself
         trainer.next_checkpoint += every
+
+
+def kept_precision_record(run_dir: Path, record: dict[str, Any]) -> dict[str, Any]:
+    """A resumed run's config.json "precision": the saved entry of every precision the resume kept (with
+    the timings that chose it), the new one of a precision the resume changed (cuprl.precision resolves
+    a saved value as "given", which would drop how the run's first start chose it)."""
+    try:
+        saved = read_config(run_dir).get("precision") or {}
+    except CuprlError:
+        return record
+    if not isinstance(saved, dict):
+        return record
+    return {k: saved[k] if isinstance(saved.get(k), dict) and saved[k].get("value") == v.get("value") else v
+            for k, v in record.items()}
 
 
 def check_state_finite(state: Any, path: str = "") -> list[str]:
@@ -136,6 +152,9 @@ class RunSkeleton:
     non_finite_hint = "(try a lower learning rate; a resume may lower learning rates)"
     evaluate_at_budget = True
     """evaluate inside the loop when the budget is reached (else after the last iteration's update)"""
+    defer_writes = False
+    """build the run without writing its directory; `commit()` writes it (a group commits every run only
+    once every run of the group passed its checks: cuprl.training.group)"""
 
     def __init__(self, cfg: TrainConfig, sources: list[SourcePolicy] | None = None):
         validate_config(cfg, sources_given=bool(sources))
@@ -158,6 +177,8 @@ class RunSkeleton:
         # config.json records the resolved values and how they were chosen
         self.cfg, self.precision_record = resolve_precision(
             cfg, spec.observation_dim, spec.action_dim, self._saved_config)
+        if self._saved_config is not None:
+            self.precision_record = kept_precision_record(self.run_dir, self.precision_record)
         cfg = self.cfg
         if sources is None and self.method.uses_sources:
             from cuprl.sources.specs import load_sources
@@ -176,14 +197,28 @@ class RunSkeleton:
         self.evaluator: Evaluator | None = None  # built at the first evaluation, rewound for each later one
         self.recent_episodes: list[dict[str, float]] = []
         self.obs: np.ndarray | None = None
-        if cfg.resume and latest_checkpoint(self.run_dir) is not None:
-            self._restore()
+        found = self.resume_checkpoint()
+        self.restored = found is not None
+        if found is not None:
+            self._restore(*found)
             apply_resumable_changes(self, self._saved_config)
         else:
             self.obs = self.pool.reset()
             self.fresh_start()
-            if self.metrics.rows:  # killed before its first checkpoint: those rows are redone
-                self.metrics.truncate_after(0)
+        self.tb: Any = None
+        if not self.defer_writes:
+            self.commit()
+
+    def commit(self) -> None:
+        """The run's first writes, once every start-up check passed: make and lock the run directory,
+        truncate metrics.csv to the restored step (a resume redoes the rows after its checkpoint; a run
+        killed before its first checkpoint redoes them all), open TensorBoard, write config.json."""
+        cfg, spec = self.cfg, self.pool.spec
+        commit_run_dir(self.run_dir)
+        if self.restored:
+            self.metrics.truncate_after(self.step)
+        elif self.metrics.rows:
+            self.metrics.truncate_after(0)
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step or None)
@@ -196,6 +231,13 @@ class RunSkeleton:
             "precision": self.precision_record,
             "allocator": self.allocator_record,
         })
+
+    def resume_checkpoint(self) -> tuple[Path, dict] | None:
+        """The checkpoint a resume restores, as (path, loaded state), or None for a fresh start: the newest
+        one that loads (`load_resumable_checkpoint`). A group overrides it with the step all its runs hold."""
+        if self.cfg.resume and latest_checkpoint(self.run_dir) is not None:
+            return load_resumable_checkpoint(self.run_dir)
+        return None
 
     # ----- callbacks a trainer fills in ---------------------------------------------------------------
     def resume_slack(self) -> int:
@@ -259,8 +301,9 @@ class RunSkeleton:
         return {"learner": self.learner.state_dict(), **extra, "torch_rng": torch.get_rng_state(),
                 "meta_json": json.dumps(meta)}
 
-    def _restore(self) -> None:
-        path, state = load_resumable_checkpoint(self.run_dir)
+    def _restore(self, path: Path, state: dict) -> None:
+        """Restore the run from `state`, loaded from the checkpoint `path`. Writes nothing (`commit` then
+        truncates metrics.csv to the restored step)."""
         try:
             self.learner.load_state_dict(state["learner"])
             self.load_extra_state(state)
@@ -275,7 +318,6 @@ class RunSkeleton:
         self.elapsed, self.train_time = float(meta["elapsed"]), float(meta["train_time"])
         self.last_eval, self.recent_episodes = meta["last_eval"], meta["recent_episodes"]
         check_resume_steps(self.cfg, self.step, path)
-        self.metrics.truncate_after(self.step)
 
     def save(self) -> Path:
         """Checkpoint now, unless the state went non-finite: then stop with the last good one kept."""
