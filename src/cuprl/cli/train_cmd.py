@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -56,6 +57,11 @@ def _peek(argv: Sequence[str], option: str, default: str) -> str:
     return value
 
 
+MAX_GROUP_SEEDS = 64
+"""cuprl.training.group.MAX_GROUP_SEEDS, repeated so that parsing pays for no torch (tests/test_group_faults.py
+checks that they are the same)"""
+
+
 def split_seeds(argv: Sequence[str]) -> tuple[list[int] | None, list[str]]:
     """`--seeds 0,1,2` (or `--seeds=0-5`) taken out of argv: (the seeds, the rest), (None, argv) without it."""
     rest, value = [], None
@@ -75,11 +81,16 @@ def split_seeds(argv: Sequence[str]) -> tuple[list[int] | None, list[str]]:
         return None, rest
     seeds: list[int] = []
     try:
-        for part in value.replace(" ", "").split(","):
-            lo, dash, hi = part.partition("-")
-            seeds += list(range(int(lo), int(hi) + 1)) if dash else [int(part)]
+        parts = [(int(lo), int(hi)) if dash else (int(lo), int(lo))
+                 for lo, dash, hi in (part.partition("-") for part in value.replace(" ", "").split(","))]
     except ValueError:
         raise CuprlError(f"--seeds takes seeds like 0,1,2 or 0-5, got {value!r}") from None
+    count = sum(max(hi - lo + 1, 0) for lo, hi in parts)  # counted before any list is made (--seeds 0-10**12)
+    if count > MAX_GROUP_SEEDS:
+        raise CuprlError(f"--seeds {value} lists {count} seeds; one process trains at most {MAX_GROUP_SEEDS} "
+                         f"(split them over several commands, e.g. --seeds 0-{MAX_GROUP_SEEDS - 1})")
+    for lo, hi in parts:
+        seeds += list(range(lo, hi + 1))
     if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
         raise CuprlError(f"--seeds takes distinct seeds >= 0 like 0,1,2 or 0-5, got {value!r}")
     if any(a == "--seed" or a.startswith("--seed=") for a in rest):
@@ -93,12 +104,30 @@ def parse_group(argv: Sequence[str]) -> list[TrainConfig] | None:
     seeds, rest = split_seeds(argv)
     if seeds is None:
         return None
-    from cuprl.training.group import group_configs
+    from cuprl.validation import check_run_dir
+
     cfg = parse([a for a in rest if a != "--resume"] if "--resume" in rest else rest)
+    check_run_dir(cfg.run_dir)  # before the group's folders are named: `--run-dir ''` is refused, as for --seed
+    from cuprl.training.group import group_configs
+
     cfgs = group_configs(cfg, seeds, cfg.run_dir)
     if "--resume" in rest:  # each run directory's saved config, with the options given now on top
-        cfgs = [resumed_config(dataclasses.replace(c, resume=True), rest) for c in cfgs]
+        cfgs = [dataclasses.replace(c, resume=True) for c in cfgs]
+        saved = [c for c in cfgs if _holds_config(c)]
+        if not saved:  # none was started: the error --resume gives for one run
+            resumed_config(cfgs[0], rest)
+        # a seed whose folder holds no run yet (a group stopped while it started, before that seed's
+        # config.json): the group's settings, at its seed, which then starts from step 0 with the others
+        sibling = resumed_config(saved[0], rest)
+        cfgs = [resumed_config(c, rest) if _holds_config(c) else
+                dataclasses.replace(sibling, seed=c.seed, run_dir=c.run_dir) for c in cfgs]
     return cfgs
+
+
+def _holds_config(cfg: TrainConfig) -> bool:
+    from pathlib import Path
+
+    return bool(cfg.run_dir) and (Path(cfg.run_dir) / "config.json").is_file()
 
 
 def parse(argv: Sequence[str]) -> TrainConfig:
@@ -137,8 +166,27 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread so that the run stops where Ctrl-C would (nothing half-written)."""
 
 
+TERMINATED_GRACE_S = 30.0
+"""how long a SIGTERM-ed process may take to unwind before it ends anyway (see `_raise_terminated`)"""
+
+
 def _raise_terminated(signum: int, frame: object) -> None:
+    """Raise `Terminated` where the main thread is. Python drops an exception raised inside some callbacks
+    (an import lock's, a finaliser's) with an "Exception ignored" note, and the process would go on; a timer
+    then ends it anyway, as SIGTERM's default would (every file cuprl writes is written atomically)."""
+    def end() -> None:
+        print("cuprl: stopped by SIGTERM", file=sys.stderr, flush=True)
+        os._exit(128 + signal.SIGTERM)
+
+    timer = threading.Timer(TERMINATED_GRACE_S, end)
+    timer.daemon = True
+    _PENDING_ENDS.append(timer)
+    timer.start()
     raise Terminated
+
+
+_PENDING_ENDS: list[threading.Timer] = []
+"""the timers of `_raise_terminated`, cancelled once `Terminated` has left the `_sigterm_raises_terminated` block"""
 
 
 @contextlib.contextmanager
@@ -153,6 +201,8 @@ def _sigterm_raises_terminated() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+        while _PENDING_ENDS:  # the process unwound in time: no forced end
+            _PENDING_ENDS.pop().cancel()
 
 
 def _warnings_once_started(default: TrainConfig) -> Callable[[object], None]:
@@ -215,8 +265,9 @@ def main_group(cfgs: list[TrainConfig]) -> int:
         with _sigterm_raises_terminated():
             summaries = train_group(cfgs, on_start=_warnings_once_started(cfgs[0]))
     except Terminated:
-        for c in cfgs:
-            print(f"cuprl: {terminated_line(c)}", file=sys.stderr, flush=True)
+        from cuprl.training.group import group_terminated_line
+
+        print(f"cuprl: {group_terminated_line(cfgs)}", file=sys.stderr, flush=True)
         return 128 + signal.SIGTERM
     for c, summary in zip(cfgs, summaries, strict=True):
         shown = success_text(summary.get("success_rate", float("nan")), ", ")
