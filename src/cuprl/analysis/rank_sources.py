@@ -141,13 +141,49 @@ def sources_alone(sources: Sequence[SourcePolicy], task: str, seed: int, episode
     return out
 
 
-def _alone_child(conn: Any, args: tuple) -> None:
-    """Child-process body of `AloneJob`: the results (or the error, in one line) back through `conn`."""
+def _exit_with_parent(parent_pid: int) -> None:
+    """In the child: end it when its parent ends in any way (SIGKILL included), instead of finishing the
+    rollouts for nobody. Linux's parent-death signal where it exists, else a thread that watches the
+    parent's pid (a child is re-parented when its parent dies)."""
+    import os
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    if os.getppid() != parent_pid:  # the parent ended before the signal was set
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _alone_child(conn: Any, args: tuple, parent_end: Any = None, parent_pid: int | None = None) -> None:
+    """Child-process body of `AloneJob`: the results (or the error, in one line) back through `conn`.
+    `parent_end`: the parent's end of the pipe, which a forked child inherits; closed first, so that a
+    write to a pipe whose reader is gone fails (EPIPE) instead of blocking forever."""
+    if parent_end is not None:
+        parent_end.close()
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     torch.set_num_threads(1)
     try:
-        conn.send(("ok", sources_alone(*args)))
-    except Exception as e:  # reported by the parent in one line
-        conn.send(("error", f"{type(e).__name__}: {e}" if not isinstance(e, CuprlError) else str(e)))
+        try:
+            message: tuple = ("ok", sources_alone(*args))
+        except Exception as e:  # reported by the parent in one line
+            message = ("error", f"{type(e).__name__}: {e}" if not isinstance(e, CuprlError) else str(e))
+        conn.send(message)
+    except OSError:  # the parent is gone (its end of the pipe closed): nobody to report to
+        pass
     finally:
         conn.close()
 
@@ -173,9 +209,13 @@ class AloneJob:
             except Exception:  # anything unpicklable: run here instead
                 parallel = False
         if parallel:
+            import os
+
             ctx = mp.get_context(method)
             self.conn, child = ctx.Pipe(duplex=False)
-            self.process = ctx.Process(target=_alone_child, args=(child, self.args), daemon=True)
+            inherited = self.conn if method == "fork" else None  # a spawned child gets only what it is passed
+            self.process = ctx.Process(target=_alone_child, args=(child, self.args, inherited, os.getpid()),
+                                       daemon=True)
             self.process.start()
             child.close()
 
@@ -321,6 +361,37 @@ def short_cup_config(target: str, steps: int, seed: int, run_dir: Path, specs: S
         eval_every=every, eval_episodes=1, checkpoint_every=steps,
         buffer_size=max(SHORT_RUN_BUFFER, cfg.sac.batch_size), progress=progress, resume=True,
     )
+
+
+MAX_EPISODES = 1000
+"""the most fresh-goal episodes per source and action mode (the defaults' 10 take about a minute)"""
+MAX_STEPS = 200_000
+"""the most env steps of the short CUP run (the default 12k take about 3 min on 2 cores; a longer run is
+trained with `cuprl train` and ranked from with --run-dir)"""
+
+
+def check_bounds(episodes: int, steps: int) -> None:
+    """`--episodes` and `--steps` within what a report in minutes can take."""
+    if episodes > MAX_EPISODES:
+        raise CuprlError(f"--episodes {episodes} is more than rank-sources rolls out (at most {MAX_EPISODES} "
+                         f"per source; default {DEFAULT_EPISODES})")
+    if steps > MAX_STEPS:
+        raise CuprlError(f"--steps {steps} is longer than rank-sources' short CUP run (at most {MAX_STEPS}; default "
+                         f"{DEFAULT_STEPS}); train a longer run with cuprl train and rank from it with --run-dir")
+
+
+def check_out(out: Path | str | None) -> None:
+    """`--out` names a report folder that exists or can be made: not empty, not a file, writable."""
+    from cuprl.training.rundir import check_writable_folder
+
+    if out is None:
+        return
+    if not str(out).strip():
+        raise CuprlError(f"--out must name a folder for the report, got {str(out)!r}")
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise CuprlError(f"--out {path} is a file; --out names the report folder (made if missing)")
+    check_writable_folder(path, f"--out {path}", "; choose a writable --out")
 
 
 def check_steps(steps: int, kl_start: int) -> None:
@@ -560,7 +631,9 @@ def rank_sources(
     t0 = time.perf_counter()
     check_positive_int("episodes", episodes)
     check_positive_int("steps", steps, minimum=0)
+    check_bounds(episodes, 0 if run_dir is not None else steps)
     check_seed("seed", seed)
+    check_out(out)
     validate_task(target)
     base = base_config if base_config is not None else preset("cpu", "cup")
     if run_dir is None:

@@ -17,6 +17,8 @@ from cuprl.validation import check_positive_int, check_seed
 DEFAULT_SOURCES = "zoo:reach-v3,zoo:push-v3,zoo:pick-place-v3"
 DEFAULT_EPISODES = 10
 DEFAULT_STEPS = 12_000
+MAX_EPISODES = 1000
+MAX_STEPS = 200_000
 
 
 @dataclass(frozen=True)
@@ -44,10 +46,19 @@ class RankArgs:
 
     def validate(self) -> None:
         check_positive_int("episodes", self.episodes)
+        if self.episodes > MAX_EPISODES:
+            raise CuprlError(f"--episodes {self.episodes} is more than rank-sources rolls out (at most "
+                             f"{MAX_EPISODES} per source; default {DEFAULT_EPISODES})")
         if self.steps is not None:
             check_positive_int("steps", self.steps, minimum=0)
             if self.run_dir is not None:
                 raise CuprlError("give --steps (a short CUP run) or --run-dir (an existing one), not both")
+            if self.steps > MAX_STEPS:
+                raise CuprlError(f"--steps {self.steps} is longer than rank-sources' short CUP run (at most "
+                                 f"{MAX_STEPS}; default {DEFAULT_STEPS}); train a longer run with cuprl train and "
+                                 "rank from it with --run-dir")
+        if self.out.exists() and not self.out.is_dir():
+            raise CuprlError(f"--out {self.out} is a file; --out names the report folder (made if missing)")
         check_seed("seed", self.seed)
         if self.sources is not None and not self.source_list():
             raise CuprlError("--sources needs at least one source spec (e.g. zoo:reach-v3,zoo:push-v3; "
@@ -58,7 +69,23 @@ class RankArgs:
 
 
 def main(argv: Sequence[str]) -> int:
-    return run(parse(RankArgs, argv, "cuprl rank-sources"))
+    for i, arg in enumerate(argv):  # tyro reads `--out ''` as the current folder: refused before it parses
+        value = argv[i + 1] if arg == "--out" and i + 1 < len(argv) else arg.partition("=")[2] \
+            if arg.startswith("--out=") else None
+        if value is not None and not value.strip():
+            raise CuprlError(f"--out must name a folder for the report, got {value!r}")
+    args = parse(RankArgs, argv, "cuprl rank-sources")
+    from cuprl.cli.train_cmd import Terminated, _sigterm_raises_terminated
+
+    try:
+        with _sigterm_raises_terminated():
+            return run(args)
+    except Terminated:  # the acting-alone child was stopped on the way out (rank_sources' `finally`)
+        short_run = args.run_dir is None and args.steps != 0
+        again = (f"continues the short CUP run in {args.out / 'cup_run'} from its checkpoint" if short_run
+                 else "starts it again")
+        print(f"cuprl: stopped by SIGTERM; rerunning the same command {again}", file=sys.stderr, flush=True)
+        return 143
 
 
 def run(args: RankArgs) -> int:
