@@ -11,8 +11,8 @@ from doubles import ConstSource
 from cuprl.analysis import rank_sources as rs
 from cuprl.cli.main import main
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.envs.toy import GoToGoalSource
 from cuprl.errors import CuprlError
+from cuprl.sources.toy import GoToGoalSource
 
 TOY = "cuprl/PointGoal-v0"
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,11 +31,19 @@ class ReportFigures:
 
 
 def shown(path: Path, out: Path) -> str:
-    """A run's path as the report shows it: relative to the report folder when below it, else as given."""
+    """A run's path as the report shows it: relative to the report folder (`../runs/...` where it is not below
+    it), so a committed report names no folder of the machine that made it and its links still work."""
     try:
-        return Path(path).resolve().relative_to(Path(out).resolve()).as_posix()
-    except ValueError:
+        return Path(os.path.relpath(Path(path).resolve(), Path(out).resolve())).as_posix()
+    except ValueError:  # another drive (Windows): nothing relative exists
         return str(path)
+
+
+def interval_cell(lo: float, hi: float, digits: int = 2) -> str:
+    """[lo, hi] for an unsigned statistic's interval; a point is not shown as an interval."""
+    if lo == hi:
+        return f"- (a point: {fmt(lo, digits)})"
+    return f"[{fmt(lo, digits)}, {fmt(hi, digits)}]"
 
 
 def ci_cell(ci: Sequence[float]) -> str:
@@ -102,7 +111,7 @@ def render_markdown(dirs: Sequence[str | Path], out: Path, runs: Sequence[RunRec
            f"({agg['reps']} resamples, {agg['backend']}). Methods with fewer tasks are aggregated over their own "
            "tasks.", "",
            "| method | IQM | 95% CI | tasks | runs per task |", "|---|---|---|---|---|"]
-    md += [f"| {m} | {fmt(r['iqm'])} | [{fmt(r['lo'])}, {fmt(r['hi'])}] | {r['tasks']} | {r['runs_per_task']} |"
+    md += [f"| {m} | {fmt(r['iqm'])} | {interval_cell(r['lo'], r['hi'])} | {r['tasks']} | {r['runs_per_task']} |"
            for m, r in ordered(agg["iqm"], labels).items()]
     md += ["", f"![aggregate IQM]({rel(figures.iqm)})", ""]
     if figures.poi is not None:
@@ -111,7 +120,7 @@ def render_markdown(dirs: Sequence[str | Path], out: Path, runs: Sequence[RunRec
                "a run of the other method on the same task (ties 1/2), averaged over their common tasks; 0.5 is a "
                "tie.", "",
                "| method | P(improvement) | 95% CI | tasks |", "|---|---|---|---|"]
-        md += [f"| {m} | {fmt(r['poi'])} | [{fmt(r['lo'])}, {fmt(r['hi'])}] | {r['tasks']} |"
+        md += [f"| {m} | {fmt(r['poi'])} | {interval_cell(r['lo'], r['hi'])} | {r['tasks']} |"
                for m, r in agg["poi"].items()]
         md += ["", f"![probability of improvement]({rel(figures.poi)})", ""]
     md += ["## Wall-clock per env step", "",
