@@ -343,8 +343,14 @@ def on_term(signum, frame) -> None:  # noqa: ANN001
 
 
 # ---- status and collection --------------------------------------------------------------------------
+def study_run_dirs(marker: str = "config.json") -> list[Path]:
+    """The campaign's run directories (those holding `marker`), not the committed copies inside the code
+    snapshot's worktree."""
+    return sorted(p.parent for p in STUDY.rglob(marker) if CODE not in p.parents)
+
+
 def finished_runs() -> list[Path]:
-    return sorted(p.parent for p in STUDY.rglob("policy.json") if _is_finished(p.parent))
+    return [d for d in study_run_dirs("policy.json") if _is_finished(d)]
 
 
 def _is_finished(d: Path) -> bool:
@@ -453,7 +459,7 @@ def report() -> int:
 
 def status() -> int:
     total_steps = 0
-    for d in sorted(p.parent for p in STUDY.rglob("config.json")):
+    for d in study_run_dirs():
         steps = trained_steps(d)
         metrics = d / "metrics.csv"
         last = metrics.read_text().strip().splitlines()[-1].split(",")[0] if metrics.exists() else "0"
