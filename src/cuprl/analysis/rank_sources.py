@@ -171,6 +171,12 @@ def _alone_child(conn: Any, args: tuple, parent_end: Any = None, parent_pid: int
     """Child-process body of `AloneJob`: the results (or the error, in one line) back through `conn`.
     `parent_end`: the parent's end of the pipe, which a forked child inherits; closed first, so that a
     write to a pipe whose reader is gone fails (EPIPE) instead of blocking forever."""
+    import signal
+
+    # a forked child inherits the parent's handlers (cuprl's SIGTERM raises in the parent's main thread):
+    # the parent stops the child with SIGTERM (AloneJob.cancel), and Ctrl-C, sent to both, is the parent's
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if parent_end is not None:
         parent_end.close()
     if parent_pid is not None:

@@ -197,9 +197,26 @@ def _sigterm_raises_terminated() -> Iterator[None]:
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous_hook = sys.unraisablehook
+
+    def redeliver(unraisable: object) -> None:
+        """A `Terminated` that Python dropped (raised inside a callback) is signalled again: raised at the
+        next point where it stops the run, instead of an "Exception ignored" traceback."""
+        exc_type = getattr(unraisable, "exc_type", None)
+        if isinstance(exc_type, type) and issubclass(exc_type, Terminated):
+            # a moment later, from another thread: the handler then runs in the main thread outside this hook
+            again = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGTERM))
+            again.daemon = True
+            _PENDING_ENDS.append(again)
+            again.start()
+            return
+        previous_hook(unraisable)
+
+    sys.unraisablehook = redeliver
     try:
         yield
     finally:
+        sys.unraisablehook = previous_hook
         signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
         while _PENDING_ENDS:  # the process unwound in time: no forced end
             _PENDING_ENDS.pop().cancel()
