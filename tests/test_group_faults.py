@@ -433,3 +433,12 @@ def test_a_sigterm_that_python_drops_is_delivered_again():
         while time.monotonic() - t0 < 10:
             pass
     assert signal.getsignal(signal.SIGTERM) is not None
+
+
+def test_one_run_stopped_before_its_first_checkpoint_names_the_command_that_restarts_it(tmp_path):
+    d = tmp_path / "r"
+    stopped = _run("train", *GROUP, "--seed", "1", "--run-dir", str(d), cwd=tmp_path, moment="step-term", at=50)
+    assert stopped.returncode == 143, stopped.stderr
+    line = stopped.stderr.strip()
+    assert line.count("\n") == 0 and f"`cuprl train --run-dir {d} --resume` starts it again from step 0" in line, line
+    assert _run("train", "--run-dir", str(d), "--resume", cwd=tmp_path).returncode == 0

@@ -266,6 +266,9 @@ def terminated_line(cfg: TrainConfig) -> str:
 
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
     ckpt = latest_checkpoint(run_dir) if run_dir.is_dir() else None
+    if ckpt is None and (run_dir / "config.json").is_file():  # the same command would be refused: it holds a run
+        return (f"stopped by SIGTERM before the first checkpoint of {run_dir}; `cuprl train --run-dir {run_dir} "
+                "--resume` starts it again from step 0")
     if ckpt is None:
         return (f"stopped by SIGTERM before the first checkpoint of {run_dir}; rerunning the same command "
                 "starts it again")
