@@ -250,16 +250,17 @@ def plan_resume(cfgs: list[TrainConfig], dirs: list[Path]) -> ResumePlan | None:
         newest = max(files[r], default=None)
         if newest is None or newest <= step:
             continue
-        chosen = states[r][0].name if r in states else "none (a fresh start)"
+        chosen = f"resumes from {states[r][0].name}" if r in states else "starts again from step 0"
         if r in damaged:
             warnings.append(f"{_seed_prefix(seeds, r)}{damaged[r][0]}; resuming from the previous checkpoint "
-                            f"{chosen} instead")
+                            f"{states[r][0].name} instead" if r in states else
+                            f"{_seed_prefix(seeds, r)}{damaged[r][0]}; it starts again from step 0 with the others")
         else:
             why = (f"seed {', '.join(str(seeds[q]) for q in damaged)}'s newer checkpoint is damaged" if damaged
                    else "the group was stopped between two runs' checkpoint writes")
             warnings.append(f"seed {seeds[r]} was checkpointed at step {newest}, beyond the newest step all the "
-                            f"group's runs hold ({step}: {why}); it resumes from {chosen} with the others and "
-                            "redoes those steps exactly")
+                            f"group's runs hold ({step}: {why}); it {chosen} with the others and redoes those "
+                            "steps exactly")
     return ResumePlan(step, states, warnings)
 
 
