@@ -144,9 +144,12 @@ class Trainer(RunSkeleton):
 
     def check_action(self, action: np.ndarray) -> None:
         """Stop with the non-finite one-line error (`stop_non_finite`: the environment's data, a source or
-        the learning rate named as the cause) if an action about to be stepped is NaN or infinite."""
+        the learning rate named as the cause) if an action about to be stepped is NaN or infinite. The
+        losses and networks are named first where they went non-finite too (the policy's actions follow
+        them), as the checks at evaluations and checkpoints would have named them."""
         if not np.isfinite(action).all():
-            self.stop_non_finite(["action"])
+            self.check_accumulated()
+            self.stop_non_finite(check_state_finite(self.learner.state_dict()) or ["action"])
 
     def updates_due(self) -> int:
         """Gradient steps this iteration: none before the random phase ends (or the buffer holds a batch),
