@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 import pytest
 import torch
@@ -7,6 +8,9 @@ import torch
 # small torch ops ~40x slower there (docs/design.md, "Threads").
 torch.set_num_threads(1)
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The per-machine timing cache (cuprl.precision.cache_path) in a folder of the test session's own, so that the
+# suite neither reads a developer's cached timings nor leaves its own in their home folder.
+os.environ.setdefault("CUPRL_CACHE_DIR", tempfile.mkdtemp(prefix="cuprl-test-cache-"))
 
 
 @pytest.fixture(autouse=True)

@@ -243,6 +243,9 @@ class TrainConfig:
     """use Meta-World MT1's 50 pre-drawn goals instead of fresh goals every episode"""
     torch_threads: int | None = None
     """torch intra-op threads; None leaves torch's default"""
+    compile: Literal["auto", "on", "off"] = "auto"
+    """torch.compile the update: on / off; auto: only where this machine measured it faster end to end for the
+    run's budget, compilation included (cuprl.learners.compiled; eager on the AVX2 CPUs measured so far)"""
     progress: bool = True
     """show a live progress bar"""
     sac: SACConfig = field(default_factory=SACConfig)

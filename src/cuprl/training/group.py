@@ -125,6 +125,15 @@ class _Member(Trainer):
         plan = self._group.plan
         return plan.states.get(self._run) if plan is not None else None
 
+    def resolve_compile(self, spec: EnvSpec) -> tuple[TrainConfig, dict[str, Any]]:
+        """`compile` for the stacked learner of this group's size, timed once per machine
+        (cuprl.learners.compiled); every run of the group reads the same timing, so they agree."""
+        from cuprl.learners.compiled import resolve_compile
+
+        on, record = resolve_compile(self.cfg, spec.observation_dim, spec.action_dim, len(self._group._seeds),
+                                     self.sources, self._saved_config)
+        return dataclasses.replace(self.cfg, compile="on" if on else "off"), record
+
 
 def _flag(field: str) -> str:
     return "--" + field.replace("_", "-")
@@ -336,6 +345,10 @@ class GroupTrainer:
             cfg = member.cfg  # precisions already resolved by the member
             sources = limit_source_means(member.sources, cfg.source_mean_limit) if member.sources else []
             self.learner = build_group(cfg.algo, self._seeds, cfg, spec.observation_dim, spec.action_dim, sources)
+            if cfg.compile == "on":
+                from cuprl.learners.compiled import compile_learner
+
+                compile_learner(self.learner)
         return RunView(self, run)
 
     # ----- one iteration of every run --------------------------------------------------------------

@@ -382,7 +382,7 @@ def hold_run_dir(d: Path, take_now: bool | None = None, make: bool = True) -> It
 # learning rates, from cuprl.registry); nothing changes what was collected or the shape of any network
 # or buffer.
 RESUMABLE_CHANGES = {
-    "steps", "resume", "progress", "device", "torch_threads", "run_dir",
+    "steps", "resume", "progress", "device", "torch_threads", "run_dir", "compile",
     "eval_every", "eval_episodes", "checkpoint_every",
     # compute precision: `auto` (the default) resolves to the saved value on resume (cuprl.precision); an
     # explicit other value is a recorded change, for moving a run to a machine where bf16 is slow or fast
@@ -480,8 +480,8 @@ def prepare_run_dir(cfg: TrainConfig, d: Path, slack: int | None = None) -> dict
         raise CuprlError(
             f"cannot resume {d}: {shown} differ from the saved run; a resumed run may change only "
             "--steps, --eval-every, --eval-episodes, --checkpoint-every, learning rates, --device, "
-            "--torch-threads, --progress, --sac.precision and --cup.score-precision (start a new run with another "
-            "--run-dir to change the rest)"
+            "--torch-threads, --progress, --compile, --sac.precision and --cup.score-precision (start a new run with "
+            "another --run-dir to change the rest)"
         )
     if latest_checkpoint(d) is None:
         _refuse_resume_without_checkpoint(cfg, d, saved, cfg.num_envs if slack is None else slack)

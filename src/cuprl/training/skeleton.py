@@ -188,6 +188,9 @@ class RunSkeleton:
             s.check_compatible(spec.observation_dim, spec.action_dim)
             check_source_outputs(s, spec.observation_dim, self.device)
         self.sources = list(sources or [])
+        # `auto` compile becomes on or off here, by a timing cached per machine (cuprl.learners.compiled)
+        self.cfg, self.compile_record = self.resolve_compile(spec)
+        cfg = self.cfg
         self.learner = self.make_learner(spec)
         self.setup(spec)
         self.metrics = MetricsCSV(self.run_dir / "metrics.csv")
@@ -229,6 +232,7 @@ class RunSkeleton:
             "resumed_from_step": self.step,
             "resumes": resume_record(self.run_dir, cfg, self._saved_config, self.step),
             "precision": self.precision_record,
+            "compile": self.compile_record,
             "allocator": self.allocator_record,
         })
 
@@ -243,6 +247,15 @@ class RunSkeleton:
     def resume_slack(self) -> int:
         """Env steps a checkpoint may come after its due step (the collection unit)."""
         return self.cfg.num_envs
+
+    def resolve_compile(self, spec: EnvSpec) -> tuple[TrainConfig, dict[str, Any]]:
+        """The run's config with `compile` resolved, and config.json's record of how. Only the stacked
+        learners (GroupTrainer: SAC and CUP) compile; the one-run learners of the other methods run eager."""
+        if self.cfg.compile == "on":
+            raise CuprlError(f"--compile on needs a stacked learner (sac or cup); {self.cfg.algo} runs eager "
+                             "(--compile off or auto)")
+        return (dataclasses.replace(self.cfg, compile="off"),
+                {"value": "off", "how": f"{self.cfg.algo} trains on a one-run learner, which runs eager"})
 
     def make_learner(self, spec: EnvSpec) -> Any:
         raise NotImplementedError
