@@ -82,12 +82,14 @@ def test_config_json_records_the_choice_and_resume_keeps_it(monkeypatch, tmp_pat
     assert saved["config"]["cup"]["score_precision"] == "bf16"
     assert saved["config"]["sac"]["precision"] == "fp32"  # auto keeps SAC's networks in fp32 (issue 28)
     assert saved["precision"]["cup.score_precision"]["how"].startswith("measured")
-    # the same run resumed on a "machine" without bf16: auto keeps the saved bf16, and no change is recorded
+    first = saved["precision"]["cup.score_precision"]
+    # the same run resumed on a "machine" without bf16: auto keeps the saved bf16, and no change is recorded;
+    # config.json keeps the record of how the first start chose it, timings included (issue 29, item 8)
     asked = _force(monkeypatch, False, 0.2)
     train(_cfg(tmp_path, steps=400, resume=True))
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["config"]["cup"]["score_precision"] == "bf16"
-    assert saved["precision"]["cup.score_precision"]["how"] == "kept from the saved run"
+    assert saved["precision"]["cup.score_precision"] == first
     assert asked == [] and all("cup.score_precision" not in r.get("changed", {}) for r in saved["resumes"])
     # an explicit value on resume is applied and recorded as a change
     train(_cfg(tmp_path, steps=500, resume=True, cup=CUPConfig(kl_start=0, score_precision="fp32")))

@@ -85,14 +85,17 @@ def apply_resumable_changes(trainer: Any, saved: dict | None) -> None:
         trainer.next_checkpoint += every
 
 
-def kept_precision_record(run_dir: Path, record: dict[str, Any]) -> dict[str, Any]:
+def kept_precision_record(run_dir: Path, record: dict[str, Any], section: str = "precision") -> dict[str, Any]:
     """A resumed run's config.json "precision": the saved entry of every precision the resume kept (with
     the timings that chose it), the new one of a precision the resume changed (cuprl.precision resolves
-    a saved value as "given", which would drop how the run's first start chose it)."""
+    a saved value as "given", which would drop how the run's first start chose it). `section` "compile":
+    the same for the compile record (config.json's "compile", one entry: record = {"compile": entry})."""
     try:
-        saved = read_config(run_dir).get("precision") or {}
+        saved = read_config(run_dir).get(section) or {}
     except CuprlError:
         return record
+    if section == "compile":
+        saved = {"compile": saved}
     if not isinstance(saved, dict):
         return record
     return {k: saved[k] if isinstance(saved.get(k), dict) and saved[k].get("value") == v.get("value") else v
@@ -190,6 +193,9 @@ class RunSkeleton:
         self.sources = list(sources or [])
         # `auto` compile becomes on or off here, by a timing cached per machine (cuprl.learners.compiled)
         self.cfg, self.compile_record = self.resolve_compile(spec)
+        if self._saved_config is not None:  # as the precision record: how the first start chose it, if kept
+            kept = kept_precision_record(self.run_dir, {"compile": self.compile_record}, section="compile")
+            self.compile_record = kept["compile"]
         cfg = self.cfg
         self.learner = self.make_learner(spec)
         self.setup(spec)
