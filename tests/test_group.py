@@ -40,6 +40,29 @@ def _bytes(path) -> bytes:
         return f.read()
 
 
+def _checkpoint_without_clock(run_dir) -> list:
+    """The newest checkpoint as a flat, comparable list: every tensor's bytes, every other value, without
+    the meta's wall-clock seconds."""
+    import json
+
+    from cuprl.training.rundir import latest_checkpoint, load_checkpoint
+
+    def flat(x, path=""):
+        if isinstance(x, torch.Tensor):
+            return [(path, x.dtype, tuple(x.shape), x.cpu().numpy().tobytes())]
+        if isinstance(x, dict):
+            return [item for k in sorted(x, key=str) for item in flat(x[k], f"{path}/{k}")]
+        if isinstance(x, (list, tuple)):
+            return [item for i, v in enumerate(x) for item in flat(v, f"{path}/{i}")]
+        return [(path, x)]
+
+    state = load_checkpoint(latest_checkpoint(run_dir))
+    meta = json.loads(state.pop("meta_json"))
+    for clock in ("elapsed", "train_time"):
+        meta.pop(clock)
+    return flat(state) + flat(meta, "meta")
+
+
 @pytest.fixture(scope="module")
 def group_of_three(tmp_path_factory):
     root = tmp_path_factory.mktemp("g3")
@@ -59,6 +82,9 @@ def test_a_run_in_a_group_equals_the_seed_alone(group_of_three, tmp_path, algo):
     train(_cfg(alone, algo, seed=1))
     assert reproducible_metrics(grouped / "s1") == reproducible_metrics(alone)  # every logged value, every evaluation
     assert _bytes(grouped / "s1" / "policy.safetensors") == _bytes(alone / "policy.safetensors")
+    # and so is everything the checkpoint saves, the global RNG state included (the stacked path never draws
+    # from it; each run saves its own seed's state), all but the wall-clock counters
+    assert _checkpoint_without_clock(grouped / "s1") == _checkpoint_without_clock(alone)
     # the runs do differ (their own seeds)
     assert reproducible_metrics(grouped / "s0") != reproducible_metrics(grouped / "s1")
 

@@ -90,7 +90,9 @@ class StackedActor(nn.Module):
     @torch.no_grad()
     def run_actor(self, run: int) -> TanhGaussianActor:
         """Run `run`'s actor as a plain `TanhGaussianActor` (a copy: the exported and evaluated policy)."""
-        actor = TanhGaussianActor(self.obs_dim, self.act_dim, self.hidden, self.log_std_min, self.log_std_max)
+        with torch.random.fork_rng(devices=[]):  # its throw-away init must not draw from the global generator:
+            # the stacked path never uses it, so a run's saved RNG state is the same alone and in a group
+            actor = TanhGaussianActor(self.obs_dim, self.act_dim, self.hidden, self.log_std_min, self.log_std_max)
         linears = [m for m in actor.net if isinstance(m, nn.Linear)]
         for linear, layer in zip(linears, self.layers, strict=True):
             linear.weight.copy_(layer.weight[run].T)

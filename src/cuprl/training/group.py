@@ -125,6 +125,12 @@ class _Member(Trainer):
         plan = self._group.plan
         return plan.states.get(self._run) if plan is not None else None
 
+    def global_rng_state(self) -> torch.Tensor:
+        """The stacked path draws nothing from the global generator (every run has its own streams), so each
+        run saves the state its own seed gave it, as the run trained alone saves: the group's shared global
+        state was last seeded by the group's last run."""
+        return torch.Generator().manual_seed(self.cfg.seed).get_state()
+
     def resolve_compile(self, spec: EnvSpec) -> tuple[TrainConfig, dict[str, Any]]:
         """`compile` for the stacked learner of this group's size, timed once per machine
         (cuprl.learners.compiled); every run of the group reads the same timing, so they agree."""

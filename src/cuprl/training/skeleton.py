@@ -317,8 +317,12 @@ class RunSkeleton:
             **extra_meta,
             "pool": self.pool.state_dict(),
         }
-        return {"learner": self.learner.state_dict(), **extra, "torch_rng": torch.get_rng_state(),
+        return {"learner": self.learner.state_dict(), **extra, "torch_rng": self.global_rng_state(),
                 "meta_json": json.dumps(meta)}
+
+    def global_rng_state(self) -> torch.Tensor:
+        """The global torch generator's state a checkpoint saves (the one-run learners draw from it)."""
+        return torch.get_rng_state()
 
     def _restore(self, path: Path, state: dict) -> None:
         """Restore the run from `state`, loaded from the checkpoint `path`. Writes nothing (`commit` then
