@@ -99,3 +99,28 @@ def test_non_finite_state_is_not_checkpointed(tmp_path):
     with pytest.raises(CuprlError, match=r"non-finite actor\..* step_0000000100\.pt is kept"):
         trainer.save()
     assert [p.name for p in checkpoints(d)] == ["step_0000000100.pt"]
+
+
+def test_config_json_names_the_machine_and_a_portable_command(tmp_path, monkeypatch):
+    """The CPU a run trained on (timings and last digits depend on it; the study reports it per run), kept
+    from the first start, each resume's machine in its entry; and the command without this machine's folders."""
+    import json
+
+    from cuprl.cli.main import main
+    from cuprl.precision import cpu_model
+    from cuprl.training.rundir import portable_command
+
+    monkeypatch.chdir(tmp_path)
+    args = ["train", "--task", "cuprl/PointGoal-v0", "--algo", "sac", "--steps", "200", "--random-steps", "100",
+            "--eval-every", "200", "--sac.hidden", "16", "16", "--no-progress", "--run-dir", str(tmp_path / "r")]
+    monkeypatch.setattr("sys.argv", ["/some/venv/bin/cuprl", *args])
+    assert main(args) == 0
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["machine"]["cpu"] == cpu_model() and saved["machine"]["cores"] >= 1
+    assert saved["command"][0] == "cuprl" and saved["command"][-1] == "r"  # relative to the folder it ran in
+    saved["machine"]["cpu"] = "the first machine"
+    (tmp_path / "r" / "config.json").write_text(json.dumps(saved))
+    assert main(["train", "--run-dir", "r", "--resume", "--steps", "300", "--no-progress"]) == 0
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["machine"]["cpu"] == "the first machine" and saved["resumes"][-1]["machine"] == cpu_model()
+    assert portable_command(["/x/python", "/elsewhere/abs"]) == ["python", "/elsewhere/abs"]

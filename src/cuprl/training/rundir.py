@@ -53,15 +53,48 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def machine_record() -> dict[str, Any]:
+    """The machine a run trains on: CPU model, cores, torch's CPU capability, OS (timings and the last digits
+    depend on it; a run resumed elsewhere records each machine in its "resumes")."""
+    from cuprl.precision import cpu_model
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "capability": torch.backends.cpu.get_cpu_capability(),
+            "platform": platform.platform()}
+
+
+def portable_command(argv: list[str] | None = None) -> list[str]:
+    """The command line as a reader can rerun it: the program's name without this machine's folders, and an
+    absolute path argument under the current folder made relative to it."""
+    argv = list(sys.argv if argv is None else argv)
+    if not argv:
+        return argv
+    cwd = Path.cwd()
+
+    def rel(a: str) -> str:
+        if not os.path.isabs(a):
+            return a
+        try:
+            return Path(a).relative_to(cwd).as_posix() or "."
+        except ValueError:
+            return a
+
+    name = Path(argv[0]).name
+    return ["cuprl" if name in ("main.py", "cuprl", "__main__.py") else name, *[rel(a) for a in argv[1:]]]
+
+
 def write_config(run_dir: Path, config: dict, extra: dict[str, Any]) -> None:
     """config.json, under the run directory's lock (taken here if this process does not hold it yet: a
-    new run's folder exists from its first write on)."""
+    new run's folder exists from its first write on). "machine" stays that of the run's first start."""
     if not holds_run_dir_lock(run_dir):
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         acquire_run_dir_lock(run_dir)
+    machine = machine_record()
+    with contextlib.suppress(CuprlError, OSError):
+        machine = read_config(run_dir).get("machine") or machine
     atomic_write_json(
         run_dir / "config.json",
-        {"config": config, "command": sys.argv, "versions": package_versions(), **extra},
+        {"config": config, "command": portable_command(), "versions": package_versions(), "machine": machine,
+         **extra},
     )
 
 
@@ -525,7 +558,7 @@ def resume_record(run_dir: Path, cfg: TrainConfig, saved: dict | None, step: int
     changed = {
         k: [b, a] for k, a, b in config_differences(to_dict(cfg), saved) if k not in ("resume", "run_dir")
     }
-    return [*history, {"at_step": step, "changed": changed}]
+    return [*history, {"at_step": step, "changed": changed, "machine": machine_record()["cpu"]}]
 
 
 def check_resume_steps(cfg: TrainConfig, step: int, path: Path) -> None:
