@@ -495,14 +495,15 @@ def main() -> int:
         return 0
     if a.sweep:
         return sweep(a.sweep)
-    if a.ship_sources:
+    if a.ship_sources:  # every accepted source ships, whatever the others do (issue 30, part 0)
+        shipped = [ship_source(t) for t in SOURCE_TASKS
+                   if (source_eval(source_run_dir(t)) or {}).get("accepted_at") is not None]
         decision = source_decision()
-        if decision is None:
-            raise SystemExit("part 0 is not finished")
-        for t in SOURCE_TASKS:
-            if decision["accepted_at"][t] is not None:
-                ship_source(t)
-        print(json.dumps(decision))
+        print(f"shipped {len(shipped)}; source set: {json.dumps(decision) if decision else 'not decided yet'}")
+        if decision is not None:
+            from cuprl.policies.export import atomic_write_json
+
+            atomic_write_json(REPO / RESULTS / "sources" / "decision.json", decision)
         return 0
     STUDY.mkdir(parents=True, exist_ok=True)
     commit = code_snapshot(a.update_code)

@@ -117,3 +117,19 @@ def test_scripted_source_batches_rows_independently():
     batched = src.distribution(torch.as_tensor(obs))[0]
     looped = torch.cat([src.distribution(torch.as_tensor(o[None]))[0] for o in obs])
     torch.testing.assert_close(batched, looped)
+
+
+def test_the_sac_trained_zoo_loads_and_names_what_it_has():
+    """zoo-rl:TASK: SAC trained on the task's own reward (the study's part 0), shipped with a card that says
+    how it was made and how well it does."""
+    import json
+
+    from cuprl.sources.specs import ZOO_DIR, load_source
+
+    src = load_source("zoo-rl:reach-v3", 39, 4)
+    assert src.name == "zoo-rl:reach-v3"
+    card = json.loads((ZOO_DIR / "rl" / "reach-v3.json").read_text())
+    assert card["source_kind"] == "sac_trained" and card["eval"]["episodes"] == 50
+    assert card["eval"]["success_rate"] >= 0.9 and "mean_log_pi_own_states" in card and card["command"]
+    with pytest.raises(CuprlError, match=r"the SAC-trained zoo has no policy for 'nope-v3'; it has: .*reach-v3"):
+        load_source("zoo-rl:nope-v3", 39, 4)
