@@ -39,46 +39,10 @@ MOMENTS = [  # (name, driver moment, at, the step the group resumes from)
     ("SIGTERM between two seeds' checkpoint writes", "checkpoint-term", 600, 300),
 ]
 
-DRIVER = r"""
-import os, signal, sys
-moment, at, argv = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-import cuprl.training.loop as loop
-import cuprl.training.skeleton as sk
-sig = signal.SIGTERM if moment.endswith("-term") else signal.SIGKILL
-moment = moment.removesuffix("-term")
-def stop():
-    os.kill(os.getpid(), sig)
-if moment == "startup":
-    real_wc = sk.write_config
-    def write_config(run_dir, *a, **k):
-        if str(run_dir).endswith("s1"):
-            stop()
-        return real_wc(run_dir, *a, **k)
-    sk.write_config = write_config
-elif moment == "step":
-    real_step = loop.Trainer.step_envs
-    def step_envs(self, *a, **k):
-        if self.step >= at and self.cfg.seed == 1:
-            stop()
-        return real_step(self, *a, **k)
-    loop.Trainer.step_envs = step_envs
-elif moment == "checkpoint":
-    real_save = sk.save_checkpoint
-    def save_checkpoint(run_dir, step, state):
-        if step == at and str(run_dir).endswith("s1"):
-            stop()
-        return real_save(run_dir, step, state)
-    sk.save_checkpoint = save_checkpoint
-elif moment == "export":
-    real_policy = sk.save_policy
-    def save_policy(run_dir, *a, **k):
-        if str(run_dir).endswith("s1"):
-            stop()
-        return real_policy(run_dir, *a, **k)
-    sk.save_policy = save_policy
-from cuprl.cli.main import main
-sys.exit(main(argv))
-"""
+# the test's own driver (`python -c DRIVER MOMENT AT ARGV...`: `cuprl ARGV` stopped by a signal to itself at
+# MOMENT), so that the benchmark and tests/test_group_faults.py stop a group at exactly the same places
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_group_faults import DRIVER  # noqa: E402
 
 
 def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
