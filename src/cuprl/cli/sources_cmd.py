@@ -7,7 +7,6 @@ once; `make` distils one Meta-World scripted expert into a zoo policy (cuprl.zoo
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,14 +111,16 @@ def _list(args: ListArgs) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from cuprl.sources.zoo import list_zoo
+    from cuprl.sources.zoo import SUB_ZOOS, ZOO_DIR, list_zoo
 
     rows = list_zoo(args.zoo_dir)
+    if args.zoo_dir is None:  # the shipped zoo: its sub-zoos too (zoo-sac:, zoo-rl:)
+        rows += [r for folder, _ in SUB_ZOOS.values() for r in list_zoo(ZOO_DIR / folder)]
     table = Table(title="cuprl zoo" if rows else "cuprl zoo (empty: make entries with `cuprl sources make`)",
                   caption="full cards: cuprl sources show zoo:TASK" if rows else None)
     # One line per policy in 80 columns: the name is never truncated (it is what a user types next,
     # `--sources zoo:TASK`, and names the task); the provenance is cut with an ellipsis instead.
-    names = [r["name"] if r["name"] == f"zoo:{r['task']}" else f"{r['name']} ({r['task']})" for r in rows]
+    names = [r["name"] if r["name"].endswith(f":{r['task']}") else f"{r['name']} ({r['task']})" for r in rows]
     table.add_column("name", no_wrap=True, min_width=max([4, *(len(n) for n in names)]))
     table.add_column("success", justify="right", no_wrap=True)
     table.add_column("size", justify="right", no_wrap=True)
@@ -142,15 +143,14 @@ def _human_size(n: int) -> str:
 def describe_spec(spec: str) -> str:
     """The card of `spec` as indented JSON, or a one-line description for scripted:/random specs."""
     from cuprl.policies.card import read_card
-    from cuprl.sources.zoo import ZOO_DIR, zoo_policy_path
+    from cuprl.sources.zoo import SUB_ZOOS, ZOO_DIR, zoo_policy_path
 
     spec = spec.strip()
     kind, _, rest = spec.partition(":")
     if kind == "zoo" and rest:
         return json.dumps(read_card(zoo_policy_path(rest)), indent=2)
-    if kind.startswith("zoo-") and re.search(rf"(^|, ){re.escape(kind)}:", SPEC_HELP) and rest:
-        # a sub-zoo (zoo-sac: zoo/sac/, zoo-rl: zoo/rl/; cuprl.sources.specs.SUB_ZOOS, which imports torch)
-        folder = ZOO_DIR / kind.removeprefix("zoo-")
+    if kind in SUB_ZOOS and rest:  # zoo-sac: zoo/sac/, zoo-rl: zoo/rl/
+        folder = ZOO_DIR / SUB_ZOOS[kind][0]
         path = folder / f"{rest}.json"
         if not path.exists():
             have = ", ".join(sorted(p.stem for p in folder.glob("*.json"))) or "nothing yet"

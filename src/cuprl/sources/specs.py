@@ -13,13 +13,7 @@ from cuprl.errors import CuprlError
 from cuprl.policies.export import load_policy
 from cuprl.sources.base import ActorSource, RandomSource, SourcePolicy
 from cuprl.sources.scripted import ScriptedSource
-from cuprl.sources.zoo import SPEC_HELP, ZOO_DIR, zoo_policy_path  # noqa: F401  (the catalogue's; no torch)
-
-SUB_ZOOS = {
-    "zoo-sac": ("sac", "SAC-like"),  # DAgger clones reshaped to SAC's equilibrium log pi (cuprl.sources.sac_like)
-    "zoo-rl": ("rl", "SAC-trained"),  # SAC trained on the task's own reward (the study's part 0: benchmarks/study.py)
-}
-"""spec kind -> (folder under the zoo, what its policies are)"""
+from cuprl.sources.zoo import SPEC_HELP, SUB_ZOOS, ZOO_DIR, zoo_policy_path  # noqa: F401  (the catalogue's; no torch)
 
 
 def load_source(spec: str, observation_dim: int, action_dim: int, device: str = "cpu") -> SourcePolicy:

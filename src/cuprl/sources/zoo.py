@@ -21,6 +21,11 @@ ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
 SPEC_HELP = ("zoo:TASK, zoo-sac:TASK, zoo-rl:TASK, scripted:TASK[:STD], random[:SEED], or a path to a cuprl "
              "policy/run directory")
 """the source specs cuprl.sources.specs.load_source takes"""
+SUB_ZOOS = {
+    "zoo-sac": ("sac", "SAC-like"),  # DAgger clones reshaped to SAC's equilibrium log pi (cuprl.sources.sac_like)
+    "zoo-rl": ("rl", "SAC-trained"),  # SAC trained on the task's own reward (the study's part 0: benchmarks/study.py)
+}
+"""spec kind -> (folder under the zoo, what its policies are)"""
 
 ZOO_TASKS: tuple[str, ...] = (
     "reach-v3",
