@@ -67,8 +67,11 @@ def demo_runs(demo: DemoConfig) -> list[RunSpec]:
     from cuprl.experiments.grid import expand
 
     def configure(cfg: TrainConfig) -> TrainConfig:
+        # eager: at the demo's budget a compiled update would first cost a timing with its own compilations
+        # (~45 s each, per group size) on a fresh machine, and it was slower at every size where measured
+        # (benchmarks/results/compile_speed/); `cuprl experiment` keeps `auto`, which pays that once per machine
         return dataclasses.replace(
-            cfg, sources=tuple(demo.sources) if cfg.algo != "sac" else (),
+            cfg, sources=tuple(demo.sources) if cfg.algo != "sac" else (), compile="off",
             cup=dataclasses.replace(cfg.cup, **demo.cup_overrides),
             sac=dataclasses.replace(cfg.sac, **demo.sac_overrides),
         )
