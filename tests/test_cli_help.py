@@ -106,7 +106,7 @@ def test_listings_import_no_torch(argv):
 
 
 def test_sources_list_is_one_line_per_policy_in_80_columns():
-    from cuprl.sources.zoo import list_zoo
+    from cuprl.sources.zoo import list_shipped as list_zoo  # the zoo and its sub-zoos (zoo-sac:, zoo-rl:)
 
     rc, out, err, _ = cli_probe(["sources", "list"], columns=80)
     assert rc == 0, err

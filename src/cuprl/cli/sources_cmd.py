@@ -111,11 +111,9 @@ def _list(args: ListArgs) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from cuprl.sources.zoo import SUB_ZOOS, ZOO_DIR, list_zoo
+    from cuprl.sources.zoo import list_shipped, list_zoo
 
-    rows = list_zoo(args.zoo_dir)
-    if args.zoo_dir is None:  # the shipped zoo: its sub-zoos too (zoo-sac:, zoo-rl:)
-        rows += [r for folder, _ in SUB_ZOOS.values() for r in list_zoo(ZOO_DIR / folder)]
+    rows = list_zoo(args.zoo_dir) if args.zoo_dir is not None else list_shipped()  # shipped: with its sub-zoos
     table = Table(title="cuprl zoo" if rows else "cuprl zoo (empty: make entries with `cuprl sources make`)",
                   caption="full cards: cuprl sources show zoo:TASK" if rows else None)
     # One line per policy in 80 columns: the name is never truncated (it is what a user types next,

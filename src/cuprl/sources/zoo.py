@@ -164,3 +164,8 @@ def list_zoo(zoo_dir: str | Path | None = None) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def list_shipped() -> list[dict[str, Any]]:
+    """`list_zoo` of the shipped zoo and of its sub-zoos (zoo-sac:, zoo-rl:), in that order."""
+    return list_zoo() + [r for folder, _ in SUB_ZOOS.values() for r in list_zoo(ZOO_DIR / folder)]
