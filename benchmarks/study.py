@@ -58,8 +58,9 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}", flush=True)
 
 
-CODE = STUDY / "code"
-"""a git worktree of the commit the campaign trains with: runs never import a half-edited working tree"""
+CODE = Path("experiments/study-code")
+"""a git worktree of the commit the campaign trains with (beside experiments/study/, not in it: its committed
+result runs are no campaign runs): runs never import a half-edited working tree"""
 
 
 def code_snapshot(update: bool) -> str:

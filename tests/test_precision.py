@@ -204,12 +204,10 @@ def test_a_sweep_drivers_decision_is_recorded_by_its_runs(monkeypatch):
 
 def test_a_grouped_seed_equals_the_seed_alone_with_auto(monkeypatch, tmp_path):
     """With bf16 "hardware" the real scoring timing runs in every process that resolves `auto` (each run on a
-    fresh cache here, so each measures): seed 1 in a group of two and alone give the same metrics and policy,
-    and the timing leaves each one's checkpointed RNG state as the same run with the precision given (the
-    state a group checkpoints is the process's, which differs from a run alone's with or without the timing:
-    the stacked learner draws its own way; only the metrics and policy are per seed)."""
+    fresh cache here, so each measures): seed 1 in a group of two and alone give the same metrics, policy and
+    checkpointed RNG state, and the timing leaves that state as the same run's with the precision given."""
     from cuprl.training.group import group_configs, train_group
-    from cuprl.training.rundir import checkpoints, reproducible_metrics
+    from cuprl.training.rundir import checkpoints, load_checkpoint, reproducible_metrics
 
     monkeypatch.setattr(precision, "bf16_hardware", lambda device: (True, "forced for the test"))
     base = _cfg(tmp_path, steps=300, random_steps=100, eval_every=150, cup=CUPConfig(kl_start=150))
@@ -233,6 +231,8 @@ def test_a_grouped_seed_equals_the_seed_alone_with_auto(monkeypatch, tmp_path):
     assert (grouped / "policy.safetensors").read_bytes() == (alone / "policy.safetensors").read_bytes()
     if json.loads((grouped / "config.json").read_text())["config"]["cup"]["score_precision"] != "fp32":
         return  # a machine whose bf16 is fast: the runs with fp32 given compute otherwise
+    g_state, a_state = (load_checkpoint(checkpoints(r)[-1]) for r in (grouped, alone))
+    assert torch.equal(g_state["torch_rng"], a_state["torch_rng"])  # each run saves its own seed's state
     for auto_run, given_run in ((grouped, run(given, "g_given", True)), (alone, run(given, "alone_given", False))):
-        a, b = (torch.load(checkpoints(r)[-1], weights_only=False) for r in (auto_run, given_run))
+        a, b = (load_checkpoint(checkpoints(r)[-1]) for r in (auto_run, given_run))
         assert torch.equal(a["torch_rng"], b["torch_rng"])
