@@ -74,18 +74,6 @@ def code_snapshot(update: bool) -> str:
                           text=True).stdout.strip()
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
-
-
 def child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(REPO / CODE / "src"), "CUPRL_STUDY_REPO": str(REPO)}
 
@@ -508,6 +496,8 @@ def main() -> int:
         return 0
     STUDY.mkdir(parents=True, exist_ok=True)
     commit = code_snapshot(a.update_code)
+    from cuprl.precision import cpu_model
+
     machine = {"start": time.strftime("%Y-%m-%dT%H:%M:%S"), "commit": commit, "cpu": cpu_model(),
                "cores": os.cpu_count()}
     with (STUDY / "stretches.jsonl").open("a") as f:  # which CPU trained which stretch (runs span machines)

@@ -61,7 +61,7 @@ def run_updates(cfg: TrainConfig) -> int:
 def time_compiled(cfg: TrainConfig, obs_dim: int, act_dim: int, runs: int, sources: list) -> dict[str, float]:
     """Seconds per update of the run's stacked learner, eager and compiled (alternating rounds, the best of
     each), and the compilation's own seconds; on throw-away learners, without touching any global RNG."""
-    from cuprl.learners.grouped import build_group
+    from cuprl.learners.grouped import build_group, random_batch
 
     forced = os.environ.get(TEST_PROBE_ENV)
     if forced:
@@ -74,14 +74,7 @@ def time_compiled(cfg: TrainConfig, obs_dim: int, act_dim: int, runs: int, sourc
         learners = {k: build_group(cfg.algo, seeds, probe_cfg, obs_dim, act_dim, sources) for k in ("eager", "on")}
         for lr in learners.values():
             lr.env_step = probe_cfg.cup.kl_start + 1  # CUP's regulariser on: the cost of most of a run
-        g = torch.Generator(device=device).manual_seed(0)
-        b, r = cfg.sac.batch_size, runs
-        batch = {"obs": torch.randn(r, b, obs_dim, generator=g, device=device),
-                 "next_obs": torch.randn(r, b, obs_dim, generator=g, device=device),
-                 "action": torch.rand(r, b, act_dim, generator=g, device=device) * 2 - 1,
-                 "reward": torch.randn(r, b, generator=g, device=device),
-                 "terminated": torch.zeros(r, b, device=device)}
-        batch.update(learners["eager"].source_outputs(batch["obs"]))  # CUP: the sources' stored outputs
+        batch = random_batch(learners["eager"], cfg.sac.batch_size, torch.Generator().manual_seed(0))
         compile_learner(learners["on"])
         t0 = time.perf_counter()
         learners["on"].update(batch)  # compiles

@@ -40,6 +40,16 @@ _MODULES = ("actor", "critic", "critic_target")
 _OPTIMIZERS = ("actor_opt", "critic_opt", "alpha_opt")
 
 
+def random_batch(learner: GroupSAC, batch: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """A random (R, batch, ...) replay batch with every field the learner's update reads (its extra fields
+    too), nothing terminated: what timing probes feed an update (the values do not matter, the shapes do)."""
+    shapes = {"obs": (learner.obs_dim,), "action": (learner.act_dim,), "reward": (), "next_obs": (learner.obs_dim,),
+              "terminated": (), **learner.extra_fields()}
+    b = {k: torch.randn(learner.runs, batch, *s, generator=generator).to(learner.device) for k, s in shapes.items()}
+    b["terminated"].zero_()
+    return b
+
+
 class GroupSAC:
     """SAC (paper Eq. 3, as `SACLearner`) for the runs of `seeds`, stacked. Batches are (R, B, ...)."""
 

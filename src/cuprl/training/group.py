@@ -38,7 +38,7 @@ import torch
 from cuprl.config import TrainConfig, to_dict
 from cuprl.envs.factory import EnvSpec
 from cuprl.errors import CuprlError
-from cuprl.learners.grouped import GroupCUP, GroupSAC, build_group
+from cuprl.learners.grouped import GroupCUP, GroupSAC, build_group, random_batch
 from cuprl.sources.base import SourcePolicy, limit_source_means
 from cuprl.training.loop import Trainer
 from cuprl.training.rundir import (
@@ -545,10 +545,7 @@ def _probe(algo: str, device: str, obs_dim: int, act_dim: int, hidden: tuple[int
                                          device)
         else:
             learner = GroupSAC(seeds, obs_dim, act_dim, sac, device)
-        shapes = {"obs": (obs_dim,), "action": (act_dim,), "reward": (), "next_obs": (obs_dim,), "terminated": (),
-                  **learner.extra_fields()}
-        b = {k: torch.randn(size, batch, *s, generator=gen).to(device) for k, s in shapes.items()}
-        b["terminated"].zero_()
+        b = random_batch(learner, batch, gen)
         learner.update(b)  # warm-up
         seconds[size] = min(_time_update(learner, b) for _ in range(3)) / size  # per run-update
     chosen = 1
