@@ -38,6 +38,9 @@ class Method:
     """"module:function" of the learner factory, `function(cfg, obs_dim, act_dim, sources) -> learner`"""
     trainer: str = OFF_POLICY
     """"module:Class" of the trainer that runs it"""
+    stacked: str | None = None
+    """"module:function" of its stacked learner, `function(cfg, seeds, obs_dim, act_dim, sources)`
+    (cuprl.learners.grouped): the off-policy methods that train seeds side by side (`--seeds`)"""
     uses_sources: bool = True
     """needs --sources"""
     config_section: str | None = None
@@ -55,14 +58,18 @@ class Method:
 
     @property
     def grouped(self) -> bool:
-        """Trains several seeds in one process (`cuprl train --seeds`)."""
-        return self.trainer == GROUPED
+        """Trains several seeds in one process (`cuprl train --seeds`): it has a stacked learner, and its
+        trainer is the group trainer (`--seed N` is the group of one)."""
+        return self.stacked is not None
 
     def build_learner(self, cfg: Any, obs_dim: int, act_dim: int, sources: list) -> Any:
         return _resolve(self.build)(cfg, obs_dim, act_dim, sources)
 
+    def build_stacked(self, cfg: Any, seeds: list[int], obs_dim: int, act_dim: int, sources: list) -> Any:
+        return _resolve(self.stacked)(cfg, seeds, obs_dim, act_dim, sources)
+
     def trainer_class(self) -> type:
-        return _resolve(self.trainer)
+        return _resolve(GROUPED if self.grouped else self.trainer)
 
 
 _SAC_LRS = {"actor_opt": "sac.actor_lr", "critic_opt": "sac.critic_lr", "alpha_opt": "sac.alpha_lr"}
@@ -70,11 +77,13 @@ _SAC_LRS = {"actor_opt": "sac.actor_lr", "critic_opt": "sac.critic_lr", "alpha_o
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("sac", "SAC", "Haarnoja et al., ICML 2018",
            "no sources: the base learner every other off-policy method extends",
-           "cuprl.learners.sac:build", trainer=GROUPED, uses_sources=False, config_section="sac",
+           "cuprl.learners.sac:build", stacked="cuprl.learners.grouped:build_sac",
+           uses_sources=False, config_section="sac",
            optimizer_lrs=_SAC_LRS, docs="docs/design.md"),
     Method("cup", "CUP", "Zhang, Li, Zhang, NeurIPS 2022",
            "the critic picks the best candidate per state; the actor loss gains beta_s * KL to that guidance",
-           "cuprl.learners.cup:build", trainer=GROUPED, config_section="cup", optimizer_lrs=_SAC_LRS,
+           "cuprl.learners.cup:build", stacked="cuprl.learners.grouped:build_cup",
+           config_section="cup", optimizer_lrs=_SAC_LRS,
            cost_vs_sac=1.4, docs="docs/design.md"),
     Method("multipolar", "MULTIPOLAR", "Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020",
            "the actor's mean is a learned weighting of the source actions plus a residual",
@@ -121,7 +130,7 @@ def methods_table() -> str:
     for m in METHODS.values():
         opts = f"`--{m.config_section}.*`" if m.config_section else ""
         lines.append(f"| `{m.name}` | {m.title}: {m.summary} | {m.reference} | "
-                     f"{kinds[m.trainer]} | {'yes' if m.uses_sources else 'no'} | "
+                     f"{kinds[GROUPED if m.grouped else m.trainer]} | {'yes' if m.uses_sources else 'no'} | "
                      f"{opts} | `{m.docs}` |")
     return "\n".join(lines)
 

@@ -114,8 +114,21 @@ class GroupSAC:
         """The executed actions after the warm-up, (R, N, A); `rngs` are the runs' action generators."""
         return self.act(obs)
 
+    observes_steps = False
+    """True when `observe_step` stores fields or keeps collection state (the trainer skips it otherwise)"""
+
+    def observe_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, new_obs: torch.Tensor,
+                     done: torch.Tensor, policy_acted: bool) -> dict[str, torch.Tensor]:
+        """After every run's env step, before the transitions are stored (all (R, N, ...)): fields stored
+        with them; may advance collection state (cuprl.learners.contract). SAC: nothing."""
+        return {}
+
     def eval_policy(self, run: int) -> Callable[[np.ndarray], np.ndarray]:
-        return actor_policy(self.actor.run_actor(run), self.device)
+        return actor_policy(self.export_actor(run), self.device)
+
+    def export_actor(self, run: int) -> torch.nn.Module:
+        """Run `run`'s policy as the module exported to policy.safetensors (a plain TanhGaussianActor)."""
+        return self.actor.run_actor(run)
 
     def policy_card(self) -> dict:
         return {}
@@ -127,6 +140,11 @@ class GroupSAC:
     def actor_regularizer(self, batch, mean, log_std) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Extra actor-loss term per run, (R,), and its logged values. SAC: none."""
         return torch.zeros(self.runs, device=self.device), {}
+
+    def actor_info(self, batch, mean, log_std) -> dict[str, torch.Tensor]:
+        """Logged (R,) values after the actor and temperature steps, given the actor's detached (mean, log_std)
+        from before the step (MULTIPOLAR: its weights and residual). SAC: nothing."""
+        return {}
 
     def critic_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         with self.autocast():
@@ -164,7 +182,8 @@ class GroupSAC:
         loss_alpha.sum().backward()
         self.alpha_opt.step()
         return {"loss/actor": loss_pi.detach(), "loss/alpha": loss_alpha.detach(), "train/alpha": alpha[:, 0],
-                "train/entropy": -log_prob.detach().mean(dim=-1), **info}
+                "train/entropy": -log_prob.detach().mean(dim=-1), **info,
+                **self.actor_info(batch, mean.detach().float(), log_std.detach().float())}
 
     @torch.no_grad()
     def target_step(self) -> None:
@@ -180,21 +199,41 @@ class GroupSAC:
         return info
 
     # -- per-run state ------------------------------------------------------------------------------
+    module_names: tuple[str, ...] = _MODULES
+    """the stacked modules a run's state holds its slice of (a method adds its own networks)"""
+    optimizer_names: tuple[str, ...] = _OPTIMIZERS
+    """the optimisers over stacked parameters (their moments have the run axis)"""
+    run_tensor_names: tuple[str, ...] = ("log_alpha",)
+    """plain tensors with a leading run axis (temperatures)"""
+    generator_names: dict[str, str] = {"noise_generator": "generators"}
+    """state key -> the attribute holding one generator per run"""
+
     def run_state(self, run: int) -> dict[str, Any]:
-        """Run `run`'s slice of every tensor (the same whatever the group size), its noise generator and
-        the shared counters."""
+        """Run `run`'s slice of every tensor (the same whatever the group size), its generators, its
+        collection state and the shared counters."""
         state: dict[str, Any] = {k: {n: t[run].clone() for n, t in getattr(self, k).state_dict().items()}
-                                 for k in _MODULES}
-        for k in _OPTIMIZERS:
+                                 for k in self.module_names}
+        for k in self.optimizer_names:
             opt = getattr(self, k).state_dict()
             state[k] = {"param_groups": opt["param_groups"],
                         "state": {i: {n: (t if t.dim() == 0 else t[run]).clone() for n, t in s.items()}
                                   for i, s in opt["state"].items()}}
-        state["log_alpha"] = self.log_alpha.detach()[run].clone()
-        state["noise_generator"] = self.generators[run].get_state()
+        for k in self.run_tensor_names:
+            state[k] = getattr(self, k).detach()[run].clone()
+        for key, attr in self.generator_names.items():
+            state[key] = getattr(self, attr)[run].get_state()
+        state.update(self.collection_state(run))
         state["num_updates"] = self.num_updates
         state["layout"] = "stacked-v1"
         return state
+
+    def collection_state(self, run: int) -> dict[str, Any]:
+        """What run `run` carries between env steps besides its networks (PTF's and HAAR's active options),
+        for its checkpoint. SAC and CUP: nothing."""
+        return {}
+
+    def load_collection_states(self, states: list[dict[str, Any]]) -> None:
+        """Restore every run's `collection_state`, in run order."""
 
     def load_run_states(self, states: list[dict[str, Any]]) -> None:
         """Every run's `run_state`, in run order (runs saved alone or in any group)."""
@@ -205,9 +244,9 @@ class GroupSAC:
         updates = {int(s["num_updates"]) for s in states}
         if len(updates) > 1:
             raise ValueError(f"the runs were saved at different update counts {sorted(updates)}")
-        for k in _MODULES:
+        for k in self.module_names:
             getattr(self, k).load_state_dict({n: torch.stack([s[k][n] for s in states]) for n in states[0][k]})
-        for k in _OPTIMIZERS:
+        for k in self.optimizer_names:
             first, opt = states[0][k], getattr(self, k)
             # the configured learning rates stay (a resume may change them); the moments come from the runs
             opt.load_state_dict({"param_groups": opt.state_dict()["param_groups"], "state": {
@@ -215,9 +254,12 @@ class GroupSAC:
                     for n, t in first["state"][i].items()}
                 for i in first["state"]}})
         with torch.no_grad():
-            self.log_alpha.copy_(torch.stack([s["log_alpha"] for s in states]))
-        for g, s in zip(self.generators, states, strict=True):
-            g.set_state(s["noise_generator"])
+            for k in self.run_tensor_names:
+                getattr(self, k).copy_(torch.stack([s[k] for s in states]))
+        for key, attr in self.generator_names.items():
+            for g, s in zip(getattr(self, attr), states, strict=True):
+                g.set_state(s[key])
+        self.load_collection_states(states)
         self.num_updates = updates.pop()
 
 
@@ -325,14 +367,26 @@ class GroupCUP(GroupSAC):
         return torch.where(guided[..., None], torch.tanh(g["mean"] + g["log_std"].exp() * noise), action)
 
 
+def build_sac(cfg: Any, seeds: list[int], obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> GroupSAC:
+    """The registry's stacked factory of `sac` (plain SAC ignores `sources`)."""
+    return GroupSAC(seeds, obs_dim, act_dim, cfg.sac, cfg.device)
+
+
+def build_cup(cfg: Any, seeds: list[int], obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> GroupCUP:
+    """The registry's stacked factory of `cup`."""
+    return GroupCUP(seeds, obs_dim, act_dim, cfg.sac, cfg.cup, sources, cfg.device)
+
+
 def build_group(algo: str, seeds: list[int], cfg: Any, obs_dim: int, act_dim: int,
                 sources: list[SourcePolicy]) -> GroupSAC:
-    """The stacked learner of `algo` (sac or cup) for `seeds`; `cfg` is the runs' shared TrainConfig."""
-    if algo == "sac":
-        return GroupSAC(seeds, obs_dim, act_dim, cfg.sac, cfg.device)
-    if algo == "cup":
-        return GroupCUP(seeds, obs_dim, act_dim, cfg.sac, cfg.cup, sources, cfg.device)
-    raise ValueError(f"--algo {algo} has no stacked learner yet (sac, cup); train its seeds one per process")
+    """The stacked learner of `algo` for `seeds` (cuprl.registry's `stacked` factory); `cfg` is the runs'
+    shared TrainConfig."""
+    from cuprl.registry import method
+
+    m = method(algo)
+    if m.stacked is None:
+        raise ValueError(f"--algo {algo} has no stacked learner; train its seeds one per process")
+    return m.build_stacked(cfg, seeds, obs_dim, act_dim, sources)
 
 
 def load_into_single(learner: Any, state: dict[str, Any]) -> None:

@@ -38,7 +38,8 @@ import torch
 from cuprl.config import TrainConfig, to_dict
 from cuprl.envs.factory import EnvSpec
 from cuprl.errors import CuprlError
-from cuprl.learners.grouped import GroupCUP, GroupSAC, build_group, random_batch
+from cuprl.learners.grouped import GroupSAC, build_group, random_batch
+from cuprl.registry import METHODS
 from cuprl.sources.base import SourcePolicy, limit_source_means
 from cuprl.training.loop import Trainer
 from cuprl.training.rundir import (
@@ -54,8 +55,8 @@ from cuprl.training.rundir import (
 from cuprl.training.skeleton import check_state_finite, validate_config
 
 ProgressCallbacks = Callable[[int, dict[str, float]], None] | list | None
-GROUPED_ALGOS = ("sac", "cup")
-"""methods with a stacked learner; the others train one run per process (docs/architecture.md)"""
+GROUPED_ALGOS = tuple(m.name for m in METHODS.values() if m.grouped)
+"""methods with a stacked learner (cuprl.registry's `stacked`); the others train one run per process"""
 MAX_GROUP_SEEDS = 64
 """the most seeds one process trains (`--seeds`): each run holds its env copies, replay buffer and open
 files, and the measured speed-up of stacking ends well below this (`best_group_size` probes up to 12)"""
@@ -88,14 +89,11 @@ class RunView:
 
     @property
     def actor(self) -> torch.nn.Module:
-        """This run's policy as a plain TanhGaussianActor (exported to policy.safetensors)."""
-        return self._learner.actor.run_actor(self._run)
+        """This run's policy (exported to policy.safetensors): `export_actor`."""
+        return self._learner.export_actor(self._run)
 
     def eval_policy(self) -> Callable[[np.ndarray], np.ndarray]:
         return self._learner.eval_policy(self._run)
-
-    def observe_step(self, *args: Any) -> dict[str, torch.Tensor]:
-        return {}  # neither SAC nor CUP keeps collection state
 
     def state_dict(self) -> dict[str, Any]:
         return self._learner.run_state(self._run)
@@ -376,9 +374,20 @@ class GroupTrainer:
                     failures.append((r, str(e)))
             if failures:
                 raise CuprlError(self._name_failures(failures))
+        if actions is None:
+            actions = np.stack([m.random_action() for m in ms])
+        stepped = [m.step_envs(actions[r]) for r, m in enumerate(ms)]
+        observed: dict[str, torch.Tensor] = {}
+        if learner.observes_steps:  # every run's step seen at once, (R, N, ...): one batched forward
+            def stack(i: int) -> torch.Tensor:
+                return torch.as_tensor(np.stack([s[i] for s in stepped]), device=first.device)
+
+            done = torch.as_tensor(np.stack([np.logical_or(s[2], s[3]) for s in stepped]), device=first.device)
+            observed = learner.observe_step(obs, torch.as_tensor(actions, device=first.device), stack(0), stack(4),
+                                            done, policy_acted)
         for r, m in enumerate(ms):
-            action = actions[r] if actions is not None else m.random_action()
-            m.step_envs(obs[r], action, {k: v[r] for k, v in extras.items()}, policy_acted)
+            m.store(actions[r], stepped[r], {**{k: v[r] for k, v in extras.items()},
+                                             **{k: v[r] for k, v in observed.items()}})
 
     def train(self) -> None:
         ms, learner = self.members, self.learner
@@ -534,17 +543,13 @@ def _probe(algo: str, device: str, obs_dim: int, act_dim: int, hidden: tuple[int
            num_sources: int, sac_precision: str, score_precision: str, max_size: int) -> tuple[int, dict[int, float]]:
     from cuprl.config import CUPConfig, SACConfig
 
-    sac = SACConfig(hidden=hidden, batch_size=batch, precision=sac_precision)
-    cup = CUPConfig(kl_start=0, score_precision=score_precision)
+    cfg = TrainConfig(algo=algo, device=device, sac=SACConfig(hidden=hidden, batch_size=batch, precision=sac_precision),
+                      cup=CUPConfig(kl_start=0, score_precision=score_precision))
     gen = torch.Generator().manual_seed(0)
     seconds: dict[int, float] = {}
     for size in (s for s in PROBE_SIZES if s <= max_size):
-        seeds = list(range(size))
-        if algo == "cup":
-            learner: GroupSAC = GroupCUP(seeds, obs_dim, act_dim, sac, cup, [_ProbeSource(act_dim)] * num_sources,
-                                         device)
-        else:
-            learner = GroupSAC(seeds, obs_dim, act_dim, sac, device)
+        sources = [_ProbeSource(act_dim)] * num_sources
+        learner = build_group(algo, list(range(size)), cfg, obs_dim, act_dim, sources)
         b = random_batch(learner, batch, gen)
         learner.update(b)  # warm-up
         seconds[size] = min(_time_update(learner, b) for _ in range(3)) / size  # per run-update

@@ -115,20 +115,9 @@ class Trainer(RunSkeleton):
         policy_acted = self.step >= cfg.random_steps
         action = learner.behaviour_action(obs_t, extras, self.action_rng).cpu().numpy() if policy_acted \
             else self.random_action()
-        self.step_envs(obs_t, action, extras, policy_acted)
-
-    def random_action(self) -> np.ndarray:
-        """The warm-up's uniform-random actions of every env copy, from the run's action generator."""
-        return self.action_rng.uniform(-1.0, 1.0, (self.cfg.num_envs, self.pool.spec.action_dim)).astype(np.float32)
-
-    def step_envs(self, obs_t: torch.Tensor, action: np.ndarray, extras: dict[str, torch.Tensor],
-                  policy_acted: bool) -> None:
-        """Step the env copies with `action`, store the transitions with `extras` (and `observe_step`'s).
-        A non-finite action stops the run first (`check_action`): MuJoCo would warn on every step and write
-        MUJOCO_LOG.TXT into the current folder before the losses showed it."""
-        self.check_action(action)
-        next_obs, reward, terminated, truncated, obs, finished = self.pool.step(action)
-        extras.update(self.learner.observe_step(
+        stepped = self.step_envs(action)
+        next_obs, _, terminated, truncated, obs, _ = stepped
+        extras.update(learner.observe_step(
             obs_t,
             torch.as_tensor(action, device=self.device),
             torch.as_tensor(next_obs, device=self.device),
@@ -136,6 +125,23 @@ class Trainer(RunSkeleton):
             torch.as_tensor(np.logical_or(terminated, truncated), device=self.device),
             policy_acted,
         ))
+        self.store(action, stepped, extras)
+
+    def random_action(self) -> np.ndarray:
+        """The warm-up's uniform-random actions of every env copy, from the run's action generator."""
+        return self.action_rng.uniform(-1.0, 1.0, (self.cfg.num_envs, self.pool.spec.action_dim)).astype(np.float32)
+
+    def step_envs(self, action: np.ndarray) -> tuple:
+        """Step the env copies with `action`: (next_obs, reward, terminated, truncated, obs, finished) of
+        `EnvPool.step`. A non-finite action stops the run first (`check_action`): MuJoCo would warn on every
+        step and write MUJOCO_LOG.TXT into the current folder before the losses showed it."""
+        self.check_action(action)
+        return self.pool.step(action)
+
+    def store(self, action: np.ndarray, stepped: tuple, extras: dict[str, torch.Tensor]) -> None:
+        """Store the transitions of `step_envs`' result `stepped` with the learner's fields `extras`, and move on
+        to the next observations."""
+        next_obs, reward, terminated, _, obs, finished = stepped
         self.buffer.add(obs=self.obs, action=action, reward=reward, next_obs=next_obs, terminated=terminated, **extras)
         self.obs = obs
         self.step += self.cfg.num_envs
