@@ -1,10 +1,14 @@
 """GPU readiness: SAC's and CUP's update at the paper preset (3x400, batch 1280, 3 sources) in three modes,
 eager, torch.compile, and torch.compile(mode="reduce-overhead") (CUDA graphs), timed side by side,
-alternating modes round by round; then the stacked learners (cuprl.learners.grouped) at S runs per
-process, S = --runs (default 1 to 64): run-updates per second, i.e. how many seeds one GPU can carry.
+alternating modes round by round, on the stacked learner SAC and CUP train with (cuprl.learners.grouped) as a
+group of one run (`--seed N`); then the stacked learners at S runs per process, S = --runs (default 1 to 64):
+run-updates per second, i.e. how many seeds one GPU can carry.
 Writes a JSON and a markdown table. Meant for a CUDA machine; on a CPU it runs too, with --device cpu.
 
     python benchmarks/gpu_speed.py --device cuda --out benchmarks/results/gpu_speed [--runs 1 2 4 8 16 32 64]
+
+(Results before issue #31 timed the one-run SACLearner/CUPLearner in the mode table; the stacked learner of
+one run replaces them, so mode-table rows of the two periods are not the same learner.)
 
 Each timing is the update alone on a fixed replay batch (collection and evaluation excluded): the part a
 GPU changes. A mode that fails to compile is recorded with its error, not hidden.
@@ -21,43 +25,44 @@ from pathlib import Path
 import torch
 
 from cuprl.config import CUPConfig, SACConfig, preset
-from cuprl.learners.cup import CUPLearner
 from cuprl.learners.grouped import GroupCUP, GroupSAC
-from cuprl.learners.sac import SACLearner
 from cuprl.sources.base import RandomSource
 
 OBS, ACT, SOURCES = 39, 4, 3
 
 
-def make(algo: str, device: str) -> tuple[object, dict[str, torch.Tensor]]:
+def build(algo: str, device: str, runs: int) -> GroupSAC:
+    """The stacked learner of `algo` for seeds 0..runs-1 at the paper preset."""
     sac_cfg: SACConfig = preset("paper", algo).sac
+    seeds = list(range(runs))
     if algo == "sac":
-        learner = SACLearner(OBS, ACT, sac_cfg, device)
-    else:
-        sources = [RandomSource(OBS, ACT, seed=i) for i in range(SOURCES)]
-        learner = CUPLearner(OBS, ACT, sac_cfg, CUPConfig(kl_start=0), sources, device)
-    b = sac_cfg.batch_size
+        return GroupSAC(seeds, OBS, ACT, sac_cfg, device)
+    sources = [RandomSource(OBS, ACT, seed=i) for i in range(SOURCES)]
+    return GroupCUP(seeds, OBS, ACT, sac_cfg, CUPConfig(kl_start=0), sources, device)
+
+
+def fixed_batch(learner: GroupSAC, device: str) -> dict[str, torch.Tensor]:
+    """One fixed replay batch (R, B, ...), the same rows for every run, with the sources' outputs."""
+    b = learner.cfg.batch_size
     g = torch.Generator().manual_seed(0)
-    batch = {"obs": torch.randn(b, OBS, generator=g), "action": torch.rand(b, ACT, generator=g) * 2 - 1,
-             "reward": torch.randn(b, generator=g), "next_obs": torch.randn(b, OBS, generator=g),
-             "terminated": torch.zeros(b)}
-    batch = {k: v.to(device) for k, v in batch.items()}
+    one = {"obs": torch.randn(b, OBS, generator=g), "action": torch.rand(b, ACT, generator=g) * 2 - 1,
+           "reward": torch.randn(b, generator=g), "next_obs": torch.randn(b, OBS, generator=g),
+           "terminated": torch.zeros(b)}
+    batch = {k: v.to(device).unsqueeze(0).expand(learner.runs, *v.shape).contiguous() for k, v in one.items()}
     batch.update(learner.source_outputs(batch["obs"]))
-    return learner, batch
+    return batch
+
+
+def make(algo: str, device: str) -> tuple[GroupSAC, dict[str, torch.Tensor]]:
+    """The learner of one run (`--seed 0`) and its batch (1, B, ...)."""
+    learner = build(algo, device, 1)
+    return learner, fixed_batch(learner, device)
 
 
 def stacked_rate(algo: str, device: str, runs: int, updates: int) -> float:
     """Run-updates per second of the stacked learner with `runs` seeds (eager), on fixed batches."""
-    sac_cfg: SACConfig = preset("paper", algo).sac
-    seeds = list(range(runs))
-    if algo == "sac":
-        learner = GroupSAC(seeds, OBS, ACT, sac_cfg, device)
-    else:
-        sources = [RandomSource(OBS, ACT, seed=i) for i in range(SOURCES)]
-        learner = GroupCUP(seeds, OBS, ACT, sac_cfg, CUPConfig(kl_start=0), sources, device)
-    _, one = make("sac", device)
-    batch = {k: v.unsqueeze(0).expand(runs, *v.shape).contiguous() for k, v in one.items()}
-    batch.update(learner.source_outputs(batch["obs"]))
+    learner = build(algo, device, runs)
+    batch = fixed_batch(learner, device)
     for _ in range(3):
         learner.update(batch)
     sync(device)
@@ -81,10 +86,13 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--runs", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64],
                    help="stacked runs per process to time (none: skip)")
+    p.add_argument("--modes", nargs="*", default=["eager", "compile", "compile+cudagraphs"],
+                   help="update modes of the first table (eager alone: a quick check without compiling)")
     args = p.parse_args()
     modes = {"eager": None, "compile": "default", "compile+cudagraphs": "reduce-overhead"}
     if not args.device.startswith("cuda"):
         modes.pop("compile+cudagraphs")
+    modes = {m: how for m, how in modes.items() if m in args.modes}
     rows = []
     for algo in ("sac", "cup"):
         runners, errors = {}, {}
@@ -110,7 +118,7 @@ def main() -> None:
                 seconds[mode] += time.perf_counter() - t0
         n = args.updates * args.rounds
         for mode in modes:
-            row = {"algo": algo, "mode": mode, "device": args.device}
+            row = {"algo": algo, "mode": mode, "device": args.device, "learner": "stacked, 1 run"}
             if mode in runners:
                 row.update(updates_per_s=n / seconds[mode], warmup_s=runners[mode][2],
                            speedup_vs_eager=seconds["eager"] / seconds[mode] if "eager" in seconds else None)
@@ -139,8 +147,8 @@ def main() -> None:
         if "error" in r:
             lines.append(f"| {r['algo']} | {r['mode']} | failed: {r['error']} | | |")
         else:
-            lines.append(f"| {r['algo']} | {r['mode']} | {r['updates_per_s']:.1f} | {r['speedup_vs_eager']:.2f}x | "
-                         f"{r['warmup_s']:.1f} |")
+            vs = "-" if r["speedup_vs_eager"] is None else f"{r['speedup_vs_eager']:.2f}x"  # --modes without eager
+            lines.append(f"| {r['algo']} | {r['mode']} | {r['updates_per_s']:.1f} | {vs} | {r['warmup_s']:.1f} |")
     lines += ["", "## Stacked runs per process (eager, paper preset)", "", "| algo | runs | run-updates/s | vs 1 run |",
               "|---|---:|---:|---:|"]
     base = {r["algo"]: r["run_updates_per_s"] for r in stacked if r.get("runs") == 1 and "error" not in r}

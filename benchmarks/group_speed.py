@@ -1,9 +1,12 @@
 """Env steps per second per core: seeds trained in one process (stacked networks) vs one run per process.
 
     python benchmarks/group_speed.py --out benchmarks/results/group_speed [--algos sac cup] [--sizes 1 2 4 6 12]
+    python benchmarks/group_speed.py --core 0 --algos multipolar ptf haar --sizes 1 6 --profile-size 0 \
+        --out benchmarks/results/group_speed_baselines
 
 Whole processes (`cuprl train`, start-up included), at the cpu preset on hammer-v3 with the demo's zoo
-sources, KL on from the first update (`--cup.kl-start 0`), one torch thread, each pinned to one core:
+sources for every method but SAC, CUP's KL on from the first update (`--cup.kl-start 0`), one torch thread,
+each pinned to one core:
 
 1. side by side (two idle cores): a process training a group of 6 seeds on core 0 while core 1 trains
    single runs back to back until it ends; then the cores swapped. Rate per core = env steps the process
@@ -41,8 +44,10 @@ def command(algo: str, seeds: list[int], run_dir: Path, steps: int, random_steps
     cmd = [sys.executable, "-m", "cuprl.cli.main", "train", "--task", "hammer-v3", "--algo", algo,
            "--steps", str(steps), "--random-steps", str(random_steps), "--eval-every", str(steps),
            "--eval-episodes", "1", "--no-progress", "--run-dir", str(run_dir)]
+    if algo != "sac":  # every other off-policy method reuses the sources (its source outputs are stored too)
+        cmd += ["--sources", SOURCES]
     if algo == "cup":
-        cmd += ["--sources", SOURCES, "--cup.kl-start", "0"]
+        cmd += ["--cup.kl-start", "0"]
     cmd += ["--seeds", ",".join(map(str, seeds))] if len(seeds) > 1 else ["--seed", str(seeds[0])]
     cmd += ["--buffer-size", "20000"]  # the runs are short: a 1M buffer per seed would only cost allocation
     return cmd
@@ -112,7 +117,7 @@ def update_curve(algo: str, sizes: list[int]) -> list[dict]:
     from cuprl.config import preset
     from cuprl.training import group
 
-    cfg = dataclasses.replace(preset("cpu", algo), task="hammer-v3", sources=tuple(SOURCES.split(",")) if algo == "cup"
+    cfg = dataclasses.replace(preset("cpu", algo), task="hammer-v3", sources=tuple(SOURCES.split(",")) if algo != "sac"
                               else ())
     group.PROBE_SIZES = tuple(sizes)
     chosen, seconds = group.best_group_size(cfg, 39, 4, max_size=max(sizes))

@@ -6,8 +6,12 @@ learn like the old one.
     python benchmarks/one_path.py digits --out benchmarks/results/one_path/after
     python benchmarks/one_path.py compare benchmarks/results/one_path/before benchmarks/results/one_path/after
 
-    # a baseline at 20k on push-wall-v3, seeds 0-2, on whichever code PYTHONPATH names (old: one per process)
-    python benchmarks/one_path.py baseline --algo ptf --out experiments/one_path/new/ptf
+    # a baseline at 20k on push-wall-v3, seeds 0-2, on whichever code PYTHONPATH names (old: one per process;
+    # new: --grouped, the three seeds in one process)
+    PYTHONPATH=OLD_CHECKOUT/src python benchmarks/one_path.py baseline --algo ptf --out experiments/one_path/old/ptf
+    python benchmarks/one_path.py baseline --algo ptf --grouped --out experiments/one_path/new/ptf
+    python benchmarks/one_path.py table experiments/one_path/old experiments/one_path/new \
+        --out benchmarks/results/one_path/baselines_20k
 
 `digits` writes digits.json: per run, the sha256 of metrics.csv less its wall-clock columns
 (cuprl.training.rundir.reproducible_metrics) and of policy.safetensors, with the commit and CPU.
@@ -99,6 +103,51 @@ def baseline(algo: str, out: Path, seeds: str, grouped: bool) -> None:
             _cuprl(["train", "--algo", algo, *BASELINE, "--seed", str(s), "--run-dir", str(d), *resume(d)])
 
 
+def _evals(run_dir: Path) -> list[dict[str, float]]:
+    import csv
+
+    with (run_dir / "metrics.csv").open() as f:
+        return [{k: float(v) for k, v in row.items() if k in ("step", "eval/success_rate", "eval/return") and v}
+                for row in csv.DictReader(f)]
+
+
+def table(old: Path, new: Path, out: Path, algos: tuple[str, ...] = ("multipolar", "ptf", "haar")) -> None:
+    """Old path against new, per baseline: the mean evaluation success (the area under the success curve)
+    and the mean evaluation return over the run, per seed, with the verdict rule's exact permutation test."""
+    from cuprl.experiments.verdict import compare
+    from cuprl.precision import cpu_model
+
+    out.mkdir(parents=True, exist_ok=True)
+    rows, record = [], {"cpu": cpu_model(), "old": str(old), "new": str(new), "args": BASELINE, "methods": {}}
+    for algo in algos:
+        arms = {}
+        for name, root in (("new", new), ("old", old)):
+            dirs = sorted((root / algo).glob("s*"))
+            evals = [_evals(d) for d in dirs if (d / "policy.safetensors").is_file()]
+            arms[name] = {"seeds": [d.name for d in dirs if (d / "policy.safetensors").is_file()],
+                          "success": [sum(e["eval/success_rate"] for e in ev) / len(ev) for ev in evals],
+                          "return": [sum(e["eval/return"] for e in ev) / len(ev) for ev in evals],
+                          "final_success": [ev[-1]["eval/success_rate"] for ev in evals]}
+        if min(len(a["success"]) for a in arms.values()) == 0:
+            continue
+        steps = int(BASELINE[BASELINE.index("--steps") + 1])
+        cs = compare("push-wall-v3", f"{algo} new", f"{algo} old", arms["new"]["success"], arms["old"]["success"],
+                     steps)
+        cr = compare("push-wall-v3", f"{algo} new", f"{algo} old", arms["new"]["return"], arms["old"]["return"],
+                     steps)
+        record["methods"][algo] = {**arms, "success_comparison": cs.to_dict(), "return_comparison": cr.to_dict()}
+        for what, c in (("success AUC", cs), ("mean eval return", cr)):
+            rows.append(f"| {algo} | {what} | {', '.join(f'{v:.2f}' for v in c.ref_auc)} | "
+                        f"{', '.join(f'{v:.2f}' for v in c.other_auc)} | {c.diff:+.2f} "
+                        f"[{c.welch_ci[0]:+.2f}, {c.welch_ci[1]:+.2f}] | {c.p:.2f} (min {c.p_min:.2f}) | "
+                        f"{c.verdict} |")
+    (out / "table.json").write_text(json.dumps(record, indent=1) + "\n")
+    md = ["| method | measure | new path, seeds 0-2 | old path, seeds 0-2 | new - old [Welch 95% CI] | "
+          "exact permutation p | verdict |", "|---|---|---|---|---|---|---|", *rows]
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -112,11 +161,17 @@ def main() -> int:
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--seeds", default="0-2")
     b.add_argument("--grouped", action="store_true", help="one process for the seeds (the new path's --seeds)")
+    t = sub.add_parser("table")
+    t.add_argument("old", type=Path)
+    t.add_argument("new", type=Path)
+    t.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
     if a.cmd == "digits":
         digits(a.out)
     elif a.cmd == "compare":
         return compare(a.before, a.after)
+    elif a.cmd == "table":
+        table(a.old, a.new, a.out)
     else:
         baseline(a.algo, a.out, a.seeds, a.grouped)
     return 0

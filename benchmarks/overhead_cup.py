@@ -4,7 +4,10 @@ so a change in machine load hits every method alike.
 
 3 sources of the zoo's architecture (2x256 tanh-Gaussian MLPs; `random:1..3`, so the benchmark
 does not depend on which zoo files exist), CUP's KL term active from the first update, PTF's
-options from the first step. Timed after a warm-up past the random phase. Usage:
+options from the first step. Timed after a warm-up past the random phase. Each method runs on the trainer
+`cuprl train --seed N` gives it: the group of one run (`GroupOfOne`) for the methods with a stacked learner
+(SAC, CUP since issue #31; results from before timed their one-run `Trainer`), the one-run `Trainer` for a
+method still without one. Usage:
 
     python benchmarks/overhead_cup.py --out benchmarks/results/overhead_cup.json [--presets cpu paper]
     python benchmarks/overhead_cup.py --algos sac cup multipolar ptf haar --presets cpu \
@@ -18,16 +21,23 @@ import dataclasses
 import json
 import tempfile
 import time
+from typing import Any
 
 import torch
 
-from cuprl.config import preset
-from cuprl.training.loop import Trainer
+from cuprl.config import TrainConfig, preset
+from cuprl.registry import method
 
 SOURCES = ("random:1", "random:2", "random:3")
 
 
-def make_trainer(preset_name: str, variant: str, precision: str, tmp: str) -> Trainer:
+def one_run(cfg: TrainConfig) -> Any:
+    """The trainer `cuprl train --seed N` runs for cfg.algo (cuprl.registry): `GroupOfOne` for a method with a
+    stacked learner, else its one-run trainer."""
+    return method(cfg.algo).trainer_class()(cfg)
+
+
+def make_trainer(preset_name: str, variant: str, precision: str, tmp: str) -> Any:
     """`variant` is an algo name, optionally with `+bf16score` or `+fp32score` (CUP's scoring precision;
     plain `cup` uses the preset's default)."""
     algo, _, option = variant.partition("+")
@@ -41,16 +51,19 @@ def make_trainer(preset_name: str, variant: str, precision: str, tmp: str) -> Tr
         ptf=dataclasses.replace(cfg.ptf, option_start=0),
         sac=dataclasses.replace(cfg.sac, precision=precision),
     )
-    trainer = Trainer(cfg)
+    trainer = one_run(cfg)
     advance(trainer, random_steps + 10 * cfg.num_envs)
     return trainer
 
 
-def advance(trainer: Trainer, steps: int) -> float:
-    t0, target = time.perf_counter(), trainer.step + steps
-    while trainer.step < target:
-        trainer.collect()
-        trainer.train()
+def advance(trainer: Any, steps: int) -> float:
+    """Seconds for `steps` more env steps of collect + train. A `GroupOfOne` collects and trains through its
+    group (every run of it: this one); its member holds the run's step count."""
+    loop, run = getattr(trainer, "group", trainer), getattr(trainer, "member", trainer)
+    t0, target = time.perf_counter(), run.step + steps
+    while run.step < target:
+        loop.collect()
+        loop.train()
     return time.perf_counter() - t0
 
 

@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from overhead_cup import advance  # the same timed chunk of collect + train (benchmarks/ is on sys.path)
+from overhead_cup import advance, one_run  # the same timed chunk of collect + train (benchmarks/ is on sys.path)
 
 # Each candidate: SAC's network and batch, and env copies per update (2 copies, 1 update per
 # iteration = 0.5 updates per transition).
@@ -40,7 +40,6 @@ SOURCES = ("random:1", "random:2", "random:3")
 
 def _trainer(name: str, algo: str, tmp: str):
     from cuprl.config import preset
-    from cuprl.training.loop import Trainer
 
     p = PRESETS[name]
     cfg = preset("cpu", algo)
@@ -50,7 +49,7 @@ def _trainer(name: str, algo: str, tmp: str):
         sources=SOURCES if algo != "sac" else (), cup=dataclasses.replace(cfg.cup, kl_start=0),
         sac=dataclasses.replace(cfg.sac, hidden=p["hidden"], batch_size=p["batch"]),
     )
-    trainer = Trainer(cfg)
+    trainer = one_run(cfg)  # SAC and CUP: the group of one run, as `cuprl train --seed N`
     advance(trainer, 2000 + 20 * p["num_envs"])
     return trainer
 

@@ -3,7 +3,9 @@
 Two settings: the paper's (3x400, batch 1280, 1 update per 10 transitions) and SB3's default
 (2x256, batch 256, 1 update per transition). All variants live in this one process and are timed
 in interleaved chunks (SB3, cuprl fp32, cuprl bf16, SB3, ...), so a change of machine load during
-the run hits every variant alike. Same torch thread count for all. Usage:
+the run hits every variant alike. Same torch thread count for all. cuprl's SAC runs as `cuprl train --seed 0`
+does: the group of one run (`GroupOfOne`, the stacked learner; results from before issue #31 timed the
+one-run `Trainer`). Usage:
 
     python benchmarks/speed_sac.py --out benchmarks/results/speed_sac.json [--threads 1] [--rounds 3]
 """
@@ -21,7 +23,7 @@ import torch
 
 from cuprl.config import SACConfig, TrainConfig
 from cuprl.envs import make_env
-from cuprl.training.loop import Trainer
+from cuprl.training.group import GroupOfOne
 
 SETTINGS = {
     "paper": dict(hidden=(400, 400, 400), batch=1280, transitions_per_update=10, chunk=1000, starts=5000),
@@ -36,14 +38,15 @@ class CuprlRunner:
             num_envs=s["transitions_per_update"], updates_per_iteration=1, buffer_size=200_000, progress=False,
             sac=SACConfig(hidden=s["hidden"], batch_size=s["batch"], precision=precision),
         )
-        self.trainer = Trainer(cfg)
+        self.trainer = GroupOfOne(cfg)
         self.advance(s["starts"] + s["chunk"] // 2)  # random phase + warm-up
 
     def advance(self, steps: int) -> float:
-        t0, target = time.perf_counter(), self.trainer.step + steps
-        while self.trainer.step < target:
-            self.trainer.collect()
-            self.trainer.train()
+        group, run = self.trainer.group, self.trainer.member  # the group collects and trains its one run
+        t0, target = time.perf_counter(), run.step + steps
+        while run.step < target:
+            group.collect()
+            group.train()
         return time.perf_counter() - t0
 
 

@@ -1,5 +1,9 @@
 """The MULTIPOLAR and PTF baselines: their equations against hand computations, gradient paths, the
-option state during collection, and short runs (run directory, exact resume, export, `cuprl eval`)."""
+option state during collection, and short runs (run directory, exact resume, export, `cuprl eval`).
+
+Every learner here is the stacked one the trainers train (GroupMultipolar, GroupPTF: batches (R, B, ...), logged
+values (R,)), every trainer the group trainer (GroupTrainer; GroupOfOne is `--seed N`). What the stacked learners
+are checked for beyond this file: tests/test_multipolar_stacked.py, tests/test_ptf_stacked.py."""
 
 import json
 import math
@@ -11,10 +15,9 @@ from torch import nn
 
 from cuprl.config import MultipolarConfig, PTFConfig, SACConfig, TrainConfig
 from cuprl.errors import CuprlError
-from cuprl.learners.cup import gaussian_kl
-from cuprl.learners.multipolar import MultipolarLearner, aggregate, load_multipolar_policy
+from cuprl.learners.multipolar import GroupMultipolar, aggregate, load_multipolar_policy
 from cuprl.learners.ptf import (
-    PTFLearner,
+    GroupPTF,
     adaptive_xi,
     consistent_options,
     imitation_weight,
@@ -26,7 +29,8 @@ from cuprl.policies.export import load_policy
 from cuprl.sources import RandomSource
 from cuprl.sources.base import SourcePolicy
 from cuprl.sources.toy import GoToGoalSource
-from cuprl.training.loop import Trainer, train
+from cuprl.training.group import GroupOfOne, GroupTrainer
+from cuprl.training.loop import train
 from cuprl.training.rundir import latest_checkpoint, read_metrics
 
 TINY = SACConfig(hidden=(16, 16), batch_size=32)
@@ -44,13 +48,16 @@ class TrainableSource(SourcePolicy):
 
 
 def _batch(learner, b=16, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(b, 4, generator=g)
-    next_obs = torch.randn(b, 4, generator=g)
-    batch = {"obs": obs, "action": torch.rand(b, 2, generator=g) * 2 - 1, "reward": torch.randn(b, generator=g),
-             "next_obs": next_obs, "terminated": torch.zeros(b)}
+    """A stacked batch (R, b, ...) whose extra fields come from the learner's own collection hooks, as the
+    trainer stores them (source outputs at s, then observe_step's fields)."""
+    g, r = torch.Generator().manual_seed(seed), learner.runs
+    obs = torch.randn(r, b, 4, generator=g)
+    next_obs = torch.randn(r, b, 4, generator=g)
+    batch = {"obs": obs, "action": torch.rand(r, b, 2, generator=g) * 2 - 1, "reward": torch.randn(r, b, generator=g),
+             "next_obs": next_obs, "terminated": torch.zeros(r, b)}
     batch.update(learner.source_outputs(obs))
-    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, torch.zeros(b, dtype=torch.bool), True))
+    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, torch.zeros(r, b, dtype=torch.bool),
+                                      True))
     return batch
 
 
@@ -75,32 +82,38 @@ def test_multipolar_aggregation_hand_case():
 @pytest.mark.parametrize("mode, expected", [("action", lambda a: a), ("pretanh", lambda a: a),
                                             ("original", torch.tanh)])
 def test_multipolar_one_source_at_init(mode, expected):
-    """W = 1, zero residual: 'action' and 'pretanh' act exactly like the source; 'original' squashes twice."""
+    """W = 1 as built, zero residual: 'action' and 'pretanh' act exactly like the source; 'original' squashes
+    twice. Two runs: every run's W starts at ones, and the exported run acts the same."""
     a = torch.tensor([0.95, -0.3])
     src = ConstSource(torch.atanh(a), torch.tensor([-1.0, -1.0]), "s")
-    learner = MultipolarLearner(4, 2, TINY, MultipolarConfig(aggregation=mode), [src])
-    last = learner.actor.net[-1]
+    learner = GroupMultipolar([0, 1], 4, 2, TINY, MultipolarConfig(aggregation=mode), [src])
+    last = learner.actor.layers[-1]
     nn.init.zeros_(last.weight), nn.init.zeros_(last.bias)
-    act = learner.act(torch.randn(3, 4), deterministic=True)
-    torch.testing.assert_close(act, expected(a).expand(3, 2))
+    obs = torch.randn(2, 3, 4)
+    act = learner.act(obs, deterministic=True)
+    torch.testing.assert_close(act, expected(a).expand(2, 3, 2))
+    for r in range(2):
+        torch.testing.assert_close(learner.export_actor(r).act(obs[r], True), expected(a).expand(3, 2))
 
 
 def test_multipolar_gradients_reach_W_and_residual_but_not_sources():
+    """The update on a batch the learner's own hooks stored, with a source that could take gradients and a
+    scripted one: the stored fields are the sources' means at s and s', the source gets no gradient, W moves in
+    every run; the exported actor, which queries its sources itself, differentiates into W and not the source."""
     src, other = TrainableSource("lin"), GoToGoalSource()
-    learner = MultipolarLearner(4, 2, TINY, MultipolarConfig(), [src, other])
-    # the acting path queries the sources itself: still no gradient into them
-    action, log_prob, _, _ = learner.actor.sample(torch.randn(8, 4))
-    (action.sum() + log_prob.sum()).backward()
-    assert src.net.weight.grad is None and src.net.bias.grad is None
-    assert learner.actor.W.grad is not None and learner.actor.W.grad.abs().sum() > 0
-    # the training path (source actions from the buffer)
+    learner = GroupMultipolar([0, 1], 4, 2, TINY, MultipolarConfig(), [src, other])
+    assert set(learner.extra_fields()) == {"source_mean", "next_source_mean"}
     batch = _batch(learner)
+    assert set(batch) == {"obs", "action", "reward", "next_obs", "terminated", *learner.extra_fields()}
     w_before = learner.actor.W.detach().clone()
     learner.update(batch)
-    assert src.net.weight.grad is None
-    assert not torch.equal(learner.actor.W, w_before)
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in learner.actor.net.parameters())
-    assert set(learner.extra_fields()) == {"source_mean", "next_source_mean"}
+    assert src.net.weight.grad is None and src.net.bias.grad is None
+    assert all(not torch.equal(learner.actor.W[r], w_before[r]) for r in range(2))
+    exported = learner.export_actor(1)
+    action, log_prob, _, _ = exported.sample(torch.randn(8, 4))
+    (action.sum() + log_prob.sum()).backward()
+    assert src.net.weight.grad is None and src.net.bias.grad is None
+    assert exported.W.grad is not None and exported.W.grad.abs().sum() > 0
 
 
 # ----- PTF: the equations -------------------------------------------------------------------------
@@ -161,67 +174,62 @@ def test_imitation_weight_decay():
     assert imitation_weight(0, 0.0, c3) == 0.0
 
 
-def test_ptf_imitation_pulls_toward_the_stored_option_only_through_the_actor():
-    s0 = ConstSource(torch.tensor([1.0, -1.0]), torch.tensor([-1.0, -1.0]), "s0")
-    s1 = ConstSource(torch.tensor([-0.5, 0.5]), torch.tensor([-0.5, -0.5]), "s1")
-    learner = PTFLearner(4, 2, TINY, PTFConfig(c1=2.0, c3=0.0), [s0, s1])
-    batch = _batch(learner)
-    batch["option"] = torch.ones(16)  # every transition collected under option 1
-    mean, log_std = learner.actor(batch["obs"])
-    reg, info = learner.actor_regularizer(batch, mean, log_std)
-    m1, l1 = s1.distribution(batch["obs"])
-    expected = 2.0 * (0.5 + 0.5 * math.tanh(3.0)) * gaussian_kl(m1, l1, mean, log_std).mean()
-    torch.testing.assert_close(reg, expected)
-    reg.backward()
-    assert all(p.grad is not None for p in learner.actor.parameters())
-    assert all(p.grad is None for p in learner.critic.parameters())
-    assert all(p.grad is None for p in learner.option_net.parameters())
-    # greedy: the option network's current choice (made to prefer option 0 here) replaces the stored one
-    learner.ptf.imitation_option = "greedy"
-    with torch.no_grad():
-        learner.option_net.q_head.bias.copy_(torch.tensor([5.0, 0.0]))
-    reg, _ = learner.actor_regularizer(batch, mean.detach(), log_std.detach())
-    m0, l0 = s0.distribution(batch["obs"])
-    torch.testing.assert_close(reg, 2.0 * (0.5 + 0.5 * math.tanh(3.0)) * gaussian_kl(m0, l0, mean, log_std).mean())
+# test_ptf_imitation_pulls_toward_the_stored_option_only_through_the_actor was here: on the stacked learner it is
+# tests/test_ptf_stacked.py's test_the_imitation_term_by_hand (the value and its gradient, stored and greedy option)
+# with test_the_sac_and_option_losses_keep_to_their_networks (no gradient into the option network).
 
 
 def test_ptf_option_step_learns_and_copies_target():
-    learner = PTFLearner(4, 2, TINY, PTFConfig(option_start=0, target_update_every=3), [GoToGoalSource(),
-                                                                                         RandomSource(4, 2, seed=1)])
+    """Five option steps of two runs (in lockstep): the online option networks move at every step, the targets
+    are hard copies of the online ones made before option updates 0 and 3 (target_update_every = 3), and left as
+    they are otherwise."""
+    learner = GroupPTF([0, 1], 4, 2, TINY, PTFConfig(option_start=0, target_update_every=3),
+                       [GoToGoalSource(), RandomSource(4, 2, seed=1)])
     batch = _batch(learner, 32)
-    batch["option"] = torch.randint(2, (32,)).float()
-    def snapshot(module):
-        return [t.detach().clone() for t in module.state_dict().values()]
+    batch["option"] = torch.randint(2, (2, 32), generator=torch.Generator().manual_seed(0)).float()
+
+    def snapshot(module, r):
+        return [t.detach()[r].clone() for t in module.state_dict().values()]
 
     for i in range(5):
-        online_before, target_before = snapshot(learner.option_net), snapshot(learner.option_target)
+        online_before = [snapshot(learner.option_net, r) for r in range(2)]
+        target_before = [snapshot(learner.option_target, r) for r in range(2)]
         info = learner.option_step(batch)
-        expected_target = online_before if i % 3 == 0 else target_before  # hard copy before updates 0 and 3
-        assert all(torch.equal(a, b) for a, b in zip(snapshot(learner.option_target), expected_target, strict=True))
-        assert not all(torch.equal(a, b) for a, b in zip(snapshot(learner.option_net), online_before, strict=True))
-    assert info["ptf/option_active"].item() == 1.0 and torch.isfinite(info["loss/option_q"])
+        for r in range(2):
+            expected_target = online_before[r] if i % 3 == 0 else target_before[r]  # copied before updates 0 and 3
+            assert all(torch.equal(a, b) for a, b in zip(snapshot(learner.option_target, r), expected_target,
+                                                         strict=True)), (i, r)
+            assert not all(torch.equal(a, b) for a, b in zip(snapshot(learner.option_net, r), online_before[r],
+                                                             strict=True)), (i, r)
+    assert info["ptf/option_active"].tolist() == [1.0, 1.0] and torch.isfinite(info["loss/option_q"]).all()
     assert learner.option_updates == 5
 
 
 # ----- PTF: options during collection ----------------------------------------------------------------
-def _ptf_trainer(tmp_path, beta_bias, **ptf):
-    cfg = TrainConfig(task="cuprl/PointGoal-v0", algo="ptf", steps=10_000, seed=2, run_dir=str(tmp_path),
-                      random_steps=10_000, buffer_size=1000, progress=False, sac=TINY, ptf=PTFConfig(**ptf))
-    trainer = Trainer(cfg, sources=[GoToGoalSource(), RandomSource(4, 2, seed=1), RandomSource(4, 2, seed=2)])
+def _ptf_options(tmp_path, beta_bias, **ptf):
+    """The options two runs (seeds 2 and 3, one group) stored over their first 150 env steps (3 episodes of
+    50), with every termination head's bias set to beta_bias."""
+    cfgs = [TrainConfig(task="cuprl/PointGoal-v0", algo="ptf", steps=10_000, seed=s, run_dir=str(tmp_path / f"s{s}"),
+                        random_steps=10_000, buffer_size=1000, progress=False, sac=TINY, ptf=PTFConfig(**ptf))
+            for s in (2, 3)]
+    trainer = GroupTrainer(cfgs, sources=[GoToGoalSource(), RandomSource(4, 2, seed=1), RandomSource(4, 2, seed=2)])
     nn.init.constant_(trainer.learner.option_net.beta_head.bias, beta_bias)
     for _ in range(150):
         trainer.collect()
-    return trainer.buffer.data["option"][:150].long()
+    return [m.buffer.data["option"][:150].long() for m in trainer.members]
 
 
 def test_options_persist_until_termination_or_episode_end(tmp_path):
-    """beta ~ 0: one option per 50-step episode (re-drawn at each reset); beta ~ 1: re-drawn at every step."""
-    kept = _ptf_trainer(tmp_path / "a", beta_bias=-50.0)
-    episodes = kept.reshape(3, 50)
-    assert (episodes == episodes[:, :1]).all()
-    switched = _ptf_trainer(tmp_path / "b", beta_bias=50.0)
-    assert len(set(switched.tolist())) == 3 and (switched[1:] != switched[:-1]).any()
-    assert (switched[1:] != switched[:-1]).float().mean() > 0.5  # random among 3 options each step (~2/3)
+    """beta ~ 0: one option per 50-step episode (re-drawn at each reset); beta ~ 1: re-drawn at every step.
+    In each run of a group of two."""
+    kept = [k.reshape(3, 50) for k in _ptf_options(tmp_path / "a", beta_bias=-50.0)]
+    for episodes in kept:
+        assert (episodes == episodes[:, :1]).all()
+    # re-drawn at the resets (uniformly among 3 here: some episode of the two runs starts with another option)
+    assert any((episodes[1:, 0] != episodes[:-1, -1]).any() for episodes in kept)
+    for switched in _ptf_options(tmp_path / "b", beta_bias=50.0):
+        assert len(set(switched.tolist())) == 3 and (switched[1:] != switched[:-1]).any()
+        assert (switched[1:] != switched[:-1]).float().mean() > 0.5  # random among 3 options each step (~2/3)
 
 
 # ----- short runs ----------------------------------------------------------------------------------------------
@@ -269,13 +277,14 @@ def test_multipolar_export_from_specs_and_cuprl_eval(tmp_path, capsys):
     from cuprl.cli.main import main
 
     run = tmp_path / "run"
-    trainer = Trainer(_run_cfg(run, "multipolar", steps=300, eval_every=300, sources=("random:1", "random:2")))
+    trainer = GroupOfOne(_run_cfg(run, "multipolar", steps=300, eval_every=300, sources=("random:1", "random:2")))
     trainer.run()
     card = json.loads((run / "policy.json").read_text())
     assert card["source_specs"] == ["random:1", "random:2"] and card["aggregation"] == "action"
     actor, _ = load_multipolar_policy(run)
     obs = torch.randn(5, 4)
-    torch.testing.assert_close(actor.act(obs, True), trainer.learner.actor.act(obs, True))
+    # the loaded policy acts as the stacked actor that trained (not only as the learner's own export of it)
+    torch.testing.assert_close(actor.act(obs, True), trainer.group.learner.act(obs[None], True)[0])
     with pytest.raises(CuprlError, match="multipolar"):
         load_policy(run)  # not a plain actor, and says so
     assert main(["eval", str(run), "--episodes", "1"]) == 0
@@ -289,8 +298,8 @@ def test_cli_parses_the_baselines_options():
                  "--multipolar.aggregation", "pretanh"])
     assert cfg.algo == "ptf" and cfg.ptf.c1 == 0.1 and cfg.ptf.imitation_option == "greedy"
     assert cfg.multipolar.aggregation == "pretanh"
-    with pytest.raises(CuprlError, match="--sources"):
-        Trainer(TrainConfig(task="cuprl/PointGoal-v0", algo="multipolar", progress=False))
+    with pytest.raises(CuprlError, match="multipolar needs --sources"):  # the start-up check, before any env
+        GroupOfOne(TrainConfig(task="cuprl/PointGoal-v0", algo="multipolar", progress=False))
 
 
 def test_run_made_before_the_baselines_still_resumes(tmp_path):

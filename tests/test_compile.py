@@ -70,7 +70,8 @@ def test_config_json_records_the_choice(tmp_path, cache):
     assert saved["config"]["compile"] == "off" and saved["compile"]["value"] == "off"
 
 
-def test_compile_on_is_refused_for_a_one_run_learner(tmp_path, capsys):
-    refused(["train", "--task", "cuprl/PointGoal-v0", "--algo", "mamba", "--sources", "random", "--compile", "on",
-             "--steps", "300", "--run-dir", str(tmp_path / "m")], capsys, "--compile on needs a stacked learner")
+@pytest.mark.parametrize("algo", ["mamba", "ptf"])
+def test_compile_on_is_refused_where_the_update_was_never_checked_compiled(tmp_path, capsys, algo):
+    refused(["train", "--task", "cuprl/PointGoal-v0", "--algo", algo, "--sources", "random", "--compile", "on",
+             "--steps", "300", "--run-dir", str(tmp_path / "m")], capsys, "--compile on is for sac and cup")
     assert not (tmp_path / "m").exists()

@@ -1,9 +1,9 @@
 """CUP's actor regulariser computed exactly, by hand, on a hand-made case (as PTF's tests do for PTF).
 
-A CUPLearner with tiny nets, two constant sources and a target critic whose weights are set so that
-Q_h(s, a) = c_h + w_h . [s, a] exactly (two different heads). The sampling noise of the candidate
-scoring is recorded, and the test recomputes from the paper's equations, in float64 numpy, written
-independently of cuprl:
+A GroupCUP of one run (the stacked learner CUP trains with; batches (1, B, ...)) with tiny nets, two constant
+sources and a target critic whose weights are set so that Q_h(s, a) = c_h + w_h . [s, a] exactly (two
+different heads). The sampling noise of the candidate scoring is replayed from the run's own generator, and
+the test recomputes from the paper's equations, in float64 numpy, written independently of cuprl:
 
     Eq. (7)   score(s, c) = (1/k) sum_j [ max_h Q_h(s, tanh u_j) - alpha * log pi_c(tanh u_j | s) ],
               u_j = mu_c + sigma_c * eps_j, log pi with the tanh change of variables (the paper's exact log pi)
@@ -30,8 +30,9 @@ import torch
 from doubles import ConstSource
 
 from cuprl.config import CUPConfig, SACConfig
-from cuprl.learners.cup import CUPLearner, candidate_scores
-from cuprl.policies.networks import EnsembleLinear, QEnsemble
+from cuprl.learners.cup import candidate_scores
+from cuprl.learners.grouped import GroupCUP
+from cuprl.policies.stacked import StackedQ
 
 # ----- the hand-made case --------------------------------------------------------------------------
 OBS = np.array([[1.0, 0.5, -0.2, -1.0],   # head 0 wins; V < 0; guidance source 0, clip binds
@@ -49,24 +50,24 @@ ALPHA = 0.5
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def set_linear_critic(q: QEnsemble, const, coef, offset: float = 10.0) -> None:
-    """Make every head an exact affine function of x = [obs, action]: the first layer copies x + offset
-    (positive, so the ReLUs pass it), the middle layers copy it on, the last adds coef . x + const."""
-    layers = [m for m in q.net if isinstance(m, EnsembleLinear)]
-    n_in = layers[0].weight.shape[1]
+def set_linear_critic(q: StackedQ, const, coef, offset: float = 10.0, run: int = 0) -> None:
+    """Make every head of run `run` an exact affine function of x = [obs, action]: the first layer copies
+    x + offset (positive, so the ReLUs pass it), the middle layers copy it on, the last adds coef . x + const."""
+    layers = list(q.layers)
+    n_in = layers[0].weight.shape[-2]
     assert all(m.weight.shape[-1] >= n_in for m in layers[:-1]), "hidden widths must hold obs + action"
     with torch.no_grad():
         for m in layers:
-            m.weight.zero_()
-            m.bias.zero_()
-        for h in range(q.num_heads):
+            m.weight[run].zero_()
+            m.bias[run].zero_()
+        for h in range(q.heads):
             for j in range(n_in):
-                layers[0].weight[h, j, j] = 1.0
-                layers[0].bias[h, 0, j] = offset
+                layers[0].weight[run, h, j, j] = 1.0
+                layers[0].bias[run, h, 0, j] = offset
                 for m in layers[1:-1]:
-                    m.weight[h, j, j] = 1.0
-                layers[-1].weight[h, j, 0] = float(coef[h][j])
-            layers[-1].bias[h, 0, 0] = float(const[h]) - offset * float(np.sum(coef[h]))
+                    m.weight[run, h, j, j] = 1.0
+                layers[-1].weight[run, h, j, 0] = float(coef[h][j])
+            layers[-1].bias[run, h, 0, 0] = float(const[h]) - offset * float(np.sum(coef[h]))
 
 
 def hand_regularizer(eps, beta1, beta2, *, reduce="max", alpha=ALPHA, kl="target||guidance", v_from="target",
@@ -113,56 +114,59 @@ def _config(log_prob: str = "tanh", **kw) -> CUPConfig:
     return CUPConfig(kl_start=0, score_log_prob=log_prob, score_precision="fp32", **kw)
 
 
-def _learner(cfg: CUPConfig | None = None) -> CUPLearner:
+def _learner(cfg: CUPConfig | None = None) -> GroupCUP:
     sources = [ConstSource(torch.tensor(m, dtype=torch.float32), torch.tensor(s, dtype=torch.float32), f"src{i}")
                for i, (m, s) in enumerate(SOURCES)]
-    learner = CUPLearner(4, 2, SACConfig(hidden=(16, 16)), cfg or _config(), sources)
+    learner = GroupCUP([0], 4, 2, SACConfig(hidden=(16, 16)), cfg or _config(), sources)
     set_linear_critic(learner.critic_target, CONST, COEF)
     learner.log_alpha.data.fill_(math.log(ALPHA))
+    # the scoring noise the case was built on (torch.manual_seed(0)'s first draw): the branches and margins below
+    # are properties of the case with this noise
+    learner.generators[0].manual_seed(0)
     return learner
 
 
-class NoiseRecorder:
-    """Wraps torch.randn, keeping every tensor it returns (the scoring noise)."""
-
-    def __init__(self):
-        self.real, self.calls = torch.randn, []
-
-    def __call__(self, *args, **kwargs):
-        out = self.real(*args, **kwargs)
-        self.calls.append(out.detach().clone())
-        return out
+def replay_scoring_noise(learner: GroupCUP, n_states: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (k, B, C, A) standard normals the run's generator gives next (from a copy of its state: the
+    scoring noise of the next guidance call), and the generator state after exactly that one draw."""
+    g = torch.Generator().set_state(learner.generators[0].get_state())
+    eps = torch.randn((learner.cup.num_samples, n_states, len(learner.candidate_names), 2), generator=g)
+    return eps, g.get_state()
 
 
-def _run(learner, monkeypatch, mean=None, log_std=None):
-    obs = torch.tensor(OBS, dtype=torch.float32)
+def _stacked(x) -> torch.Tensor:
+    """A (B, ...) float64 array as the run's (1, B, ...) float32 tensor."""
+    return torch.tensor(x, dtype=torch.float32)[None]
+
+
+def _run(learner, mean=None, log_std=None):
+    """The regulariser on the hand-made states: (reg, info) of the one run, and the scoring noise it drew."""
+    obs = _stacked(OBS)
     batch = {"obs": obs, **learner.source_outputs(obs)}
-    mean = torch.tensor(TARGET_MEAN, dtype=torch.float32) if mean is None else mean
-    log_std = torch.tensor(TARGET_LOG_STD, dtype=torch.float32) if log_std is None else log_std
-    rec = NoiseRecorder()
-    monkeypatch.setattr(torch, "randn", rec)
-    torch.manual_seed(0)
+    mean = _stacked(TARGET_MEAN) if mean is None else mean
+    log_std = _stacked(TARGET_LOG_STD) if log_std is None else log_std
+    eps, after = replay_scoring_noise(learner, OBS.shape[0])
     reg, info = learner.actor_regularizer(batch, mean, log_std)
-    monkeypatch.undo()
-    k, c = learner.cup.num_samples, len(SOURCES) + 1
-    shapes = [tuple(t.shape) for t in rec.calls]
-    assert shapes == [(k, OBS.shape[0], c, 2)], f"expected one scoring draw of (k, B, C, A), got {shapes}"
-    return reg, info, rec.calls[0].double().numpy()
+    # one scoring draw of (k, B, C, A) from the run's generator, nothing else
+    assert torch.equal(learner.generators[0].get_state(), after), "expected one scoring draw of (k, B, C, A)"
+    assert reg.shape == (1,) and all(v.shape == (1,) for v in info.values())
+    return reg[0], {k: v[0] for k, v in info.items()}, eps.double().numpy()
 
 
 def test_the_linear_critic_is_exactly_affine():
-    q = QEnsemble(4, 2, (16, 16))
+    q = StackedQ(1, 4, 2, (16, 16), [torch.Generator().manual_seed(0)])
     set_linear_critic(q, CONST, COEF)
     x = torch.randn(5, 6)
     expected = torch.tensor(CONST, dtype=torch.float32)[:, None] + torch.tensor(COEF, dtype=torch.float32) @ x.T
-    torch.testing.assert_close(q(x[:, :4], x[:, 4:]), expected, rtol=1e-5, atol=2e-4)
+    torch.testing.assert_close(q(x[None, :, :4], x[None, :, 4:])[0], expected, rtol=1e-5, atol=2e-4)
+    torch.testing.assert_close(q.evaluate(x[None, :, :4], x[None, :, 4:])[0], expected, rtol=1e-5, atol=2e-4)
 
 
 @pytest.mark.parametrize("log_prob", ["tanh", "gaussian"])
-def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch, log_prob):
+def test_regularizer_exact_value_on_the_hand_made_case(log_prob):
     learner = _learner(_config(log_prob))
     cfg = learner.cup
-    reg, info, eps = _run(learner, monkeypatch)
+    reg, info, eps = _run(learner)
     hand = hand_regularizer(eps, cfg.beta1, cfg.beta2, log_prob=log_prob)
 
     if log_prob == "tanh":  # the case exercises every branch (a property of the case, checked on the hand computation)
@@ -193,11 +197,11 @@ def test_regularizer_exact_value_on_the_hand_made_case(monkeypatch, log_prob):
         assert abs(other - hand["reg"]) > 0.02 * abs(hand["reg"]), wrong  # > 100x the tolerance
 
 
-def test_bf16_scoring_pass_picks_the_hand_computed_guidance(monkeypatch):
+def test_bf16_scoring_pass_picks_the_hand_computed_guidance():
     """bf16 scoring (auto's choice where bf16 is fast) on the same case: the same guidance per state, and EA
     within bf16's rounding of the scores (8 significant bits: 2^-8 of their magnitude, twice for a difference)."""
     learner = _learner(dataclasses.replace(_config(), score_precision="bf16"))
-    reg, info, eps = _run(learner, monkeypatch)
+    reg, info, eps = _run(learner)
     hand = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2)
     for i, name in enumerate(learner.candidate_names):
         assert float(info[f"cup/select/{name}"]) == pytest.approx(float(np.mean(hand["g"] == i)))
@@ -206,11 +210,11 @@ def test_bf16_scoring_pass_picks_the_hand_computed_guidance(monkeypatch):
     assert float(reg) > 0
 
 
-def test_kl_is_target_to_guidance_not_the_reverse(monkeypatch):
+def test_kl_is_target_to_guidance_not_the_reverse():
     """Distinct stds on the two sides: KL(target || guidance) and KL(guidance || target) differ per state,
     and the learner's value is the former."""
     learner = _learner()
-    reg, info, eps = _run(learner, monkeypatch)
+    reg, info, eps = _run(learner)
     fwd = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2)
     rev = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2, kl="guidance||target")
     active = fwd["w"] > 0
@@ -220,15 +224,15 @@ def test_kl_is_target_to_guidance_not_the_reverse(monkeypatch):
     assert abs(float(reg) - rev["reg"]) > 0.1 * fwd["reg"]
 
 
-def test_gradient_pulls_the_actor_toward_the_guidance(monkeypatch):
+def test_gradient_pulls_the_actor_toward_the_guidance():
     """d reg / d mu_t = w (mu_t - mu_g) / sigma_g^2 / B and d reg / d log sigma_t = w (sigma_t^2 / sigma_g^2 - 1) / B
     for KL(target || guidance): a descent step moves the target's mean toward the guidance's, and its std
     toward the guidance's std. The reverse KL would scale the mean gradient by 1/sigma_t^2 instead, and
     push the std the other way where the means are far apart."""
     learner = _learner()
-    mean = torch.tensor(TARGET_MEAN, dtype=torch.float32, requires_grad=True)
-    log_std = torch.tensor(TARGET_LOG_STD, dtype=torch.float32, requires_grad=True)
-    reg, _, eps = _run(learner, monkeypatch, mean, log_std)
+    mean = _stacked(TARGET_MEAN).requires_grad_(True)
+    log_std = _stacked(TARGET_LOG_STD).requires_grad_(True)
+    reg, _, eps = _run(learner, mean, log_std)
     reg.backward()
     hand = hand_regularizer(eps, learner.cup.beta1, learner.cup.beta2)
     rows = np.arange(OBS.shape[0])
@@ -239,24 +243,25 @@ def test_gradient_pulls_the_actor_toward_the_guidance(monkeypatch):
     w = hand["w"][:, None] / OBS.shape[0]
     grad_mean = w * (TARGET_MEAN - mg) / np.exp(2 * lg)
     grad_log_std = w * (np.exp(2 * TARGET_LOG_STD) / np.exp(2 * lg) - 1.0)
-    torch.testing.assert_close(mean.grad.double(), torch.tensor(grad_mean), rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(log_std.grad.double(), torch.tensor(grad_log_std), rtol=1e-4, atol=1e-5)
+    mean_grad, log_std_grad = mean.grad[0], log_std.grad[0]
+    torch.testing.assert_close(mean_grad.double(), torch.tensor(grad_mean), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(log_std_grad.double(), torch.tensor(grad_log_std), rtol=1e-4, atol=1e-5)
     pulled = hand["w"] > 0
-    toward = -(mean.grad.double().numpy()) * (mg - TARGET_MEAN)
+    toward = -(mean_grad.double().numpy()) * (mg - TARGET_MEAN)
     assert (toward[pulled] > 0).all()
-    assert np.all(mean.grad[~pulled].numpy() == 0) and np.all(log_std.grad[~pulled].numpy() == 0)
+    assert np.all(mean_grad[~pulled].numpy() == 0) and np.all(log_std_grad[~pulled].numpy() == 0)
 
 
 def test_regularizer_is_zero_where_the_target_is_best():
     """Sources that the critic ranks below the target give no pull: weight 0 at every state."""
     sources = [ConstSource(torch.tensor([-2.5, 2.5]), torch.tensor([-3.0, -3.0]), "bad")]  # narrow, saturated
-    learner = CUPLearner(4, 2, SACConfig(hidden=(16, 16)), _config(), sources)
+    learner = GroupCUP([0], 4, 2, SACConfig(hidden=(16, 16)), _config(), sources)
     set_linear_critic(learner.critic_target, [0.0, 0.0], [[0, 0, 0, 0, 3.0, -3.0], [0, 0, 0, 0, 3.0, -3.0]])
     learner.log_alpha.data.fill_(math.log(ALPHA))
-    obs = torch.zeros(8, 4)
+    obs = torch.zeros(1, 8, 4)
     batch = {"obs": obs, **learner.source_outputs(obs)}
-    reg, info = learner.actor_regularizer(batch, torch.full((8, 2), 0.0) + torch.tensor([1.0, -1.0]),
-                                          torch.full((8, 2), -0.5))
+    reg, info = learner.actor_regularizer(batch, torch.full((1, 8, 2), 0.0) + torch.tensor([1.0, -1.0]),
+                                          torch.full((1, 8, 2), -0.5))
     assert float(reg) == 0.0 and float(info["cup/select/target"]) == 1.0
 
 
@@ -264,38 +269,39 @@ def test_learner_scores_with_the_max_of_the_target_heads_and_alpha():
     """candidate_scores' default head reduction is max (paper appendix: "the max value of the two target Q
     functions"), and the learner scores with its own alpha: Eq. (7) evaluated by hand, per candidate."""
     learner = _learner()
-    obs = torch.tensor(OBS, dtype=torch.float32)
-    src = learner.source_outputs(obs)
-    means = torch.cat([src["source_mean"], torch.tensor(TARGET_MEAN, dtype=torch.float32)[:, None]], 1)
-    log_stds = torch.cat([src["source_log_std"], torch.tensor(TARGET_LOG_STD, dtype=torch.float32)[:, None]], 1)
-    alpha, k = learner.alpha, learner.cup.num_samples
+    obs = _stacked(OBS)
+    src = {k: v[0] for k, v in learner.source_outputs(obs).items()}
+    target = _stacked(TARGET_MEAN), _stacked(TARGET_LOG_STD)
+    means = torch.cat([src["source_mean"], target[0][0][:, None]], 1)
+    log_stds = torch.cat([src["source_log_std"], target[1][0][:, None]], 1)
+    alpha, k = learner.alpha[0, 0], learner.cup.num_samples
+    eps, _ = replay_scoring_noise(learner, OBS.shape[0])  # the noise the learner's guidance draws next
+
+    def q_fn(o, a):  # the run's target critic on inputs without the run axis: (heads, *batch)
+        return learner.critic_target(o[None], a[None])[0]
+
     runs = {}
     for reduce in (None, "max", "min"):
-        torch.manual_seed(3)
         kw = {} if reduce is None else {"reduce": reduce}
-        runs[reduce] = candidate_scores(learner.critic_target, obs, means, log_stds, alpha, k, **kw)
+        runs[reduce] = candidate_scores(q_fn, obs[0], means, log_stds, alpha, k, noise=eps, **kw)
     torch.testing.assert_close(runs[None], runs["max"])
     assert (runs["max"] - runs["min"] > 1.0).all()  # the heads differ by ~40 at these states
 
     # the learner's guidance uses exactly these scores (same noise), with reduce and alpha from itself
-    torch.manual_seed(3)
-    target = torch.tensor(TARGET_MEAN, dtype=torch.float32), torch.tensor(TARGET_LOG_STD, dtype=torch.float32)
-    g = learner.guidance(obs, src["source_mean"], src["source_log_std"], *target)
-    torch.testing.assert_close(g["scores"], runs["max"])
-    torch.manual_seed(3)
-    no_alpha = candidate_scores(learner.critic_target, obs, means, log_stds, torch.tensor(0.0), k)
-    assert (g["scores"] - no_alpha).abs().max() > 0.5
+    g = learner.guidance(obs, learner.source_outputs(obs)["source_mean"], learner.source_outputs(obs)["source_log_std"],
+                         *target)
+    torch.testing.assert_close(g["scores"][0], runs["max"])
+    no_alpha = candidate_scores(q_fn, obs[0], means, log_stds, torch.tensor(0.0), k, noise=eps)
+    assert (g["scores"][0] - no_alpha).abs().max() > 0.5
 
 
 def test_regularizer_off_before_kl_start():
     learner = _learner(dataclasses.replace(_config(), kl_start=100))
     learner.env_step = 99
-    obs = torch.tensor(OBS, dtype=torch.float32)
-    mean = torch.tensor(TARGET_MEAN, dtype=torch.float32, requires_grad=True)
-    reg, _ = learner.actor_regularizer({"obs": obs, **learner.source_outputs(obs)}, mean,
-                                       torch.tensor(TARGET_LOG_STD, dtype=torch.float32))
+    obs = _stacked(OBS)
+    mean = _stacked(TARGET_MEAN).requires_grad_(True)
+    reg, _ = learner.actor_regularizer({"obs": obs, **learner.source_outputs(obs)}, mean, _stacked(TARGET_LOG_STD))
     assert float(reg) == 0.0
     learner.env_step = 100
-    reg, _ = learner.actor_regularizer({"obs": obs, **learner.source_outputs(obs)}, mean,
-                                       torch.tensor(TARGET_LOG_STD, dtype=torch.float32))
+    reg, _ = learner.actor_regularizer({"obs": obs, **learner.source_outputs(obs)}, mean, _stacked(TARGET_LOG_STD))
     assert float(reg.detach()) > 0.0

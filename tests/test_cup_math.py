@@ -1,4 +1,5 @@
-"""CUP's pieces (Eqs. 7 and 12, the KL) against independent computations and hand-made cases."""
+"""CUP's pieces (Eqs. 7 and 12, the KL) against independent computations and hand-made cases, and the stacked
+learner CUP trains with (GroupCUP, one run: batches (1, B, ...)) on critics whose best action is known."""
 
 import math
 
@@ -9,13 +10,13 @@ from torch import nn
 
 from cuprl.config import CUPConfig, SACConfig
 from cuprl.learners.cup import (
-    CUPLearner,
     authors_kl,
     candidate_scores,
     gaussian_kl,
     regularization_weight,
     select_guidance,
 )
+from cuprl.learners.grouped import GroupCUP
 from cuprl.policies.networks import tanh_gaussian_log_prob
 
 
@@ -194,26 +195,38 @@ def test_weight_clipped_at_beta2_abs_v_and_zero_for_target():
     torch.testing.assert_close(w, torch.tensor([0.0, 3.0, 9.0, 18.0]))
 
 
+class StackedPeakCritic(PeakCritic):
+    """PeakCritic as a stacked learner's critic: inputs (R, *batch, .) -> (R, heads, *batch). A test double
+    standing in for the learner's critics (a known best action), not a mock of their code."""
+
+    def forward(self, obs, action):
+        return super().forward(obs, action).movedim(0, 1)
+
+
+def _cup_learner(cup: CUPConfig, sources, **sac) -> GroupCUP:
+    return GroupCUP([0], 3, 2, SACConfig(**sac), cup, sources)
+
+
 def _cup_batch(learner, b=16):
-    obs = torch.randn(b, 3)
-    batch = {"obs": obs, "action": torch.rand(b, 2) * 2 - 1, "reward": torch.randn(b), "next_obs": torch.randn(b, 3),
-             "terminated": torch.zeros(b)}
+    obs = torch.randn(1, b, 3)
+    batch = {"obs": obs, "action": torch.rand(1, b, 2) * 2 - 1, "reward": torch.randn(1, b),
+             "next_obs": torch.randn(1, b, 3), "terminated": torch.zeros(1, b)}
     batch.update(learner.source_outputs(obs))
     return batch
 
 
 def test_kl_gradient_reaches_only_the_actor():
     src = ConstSource(torch.tensor([1.0, -1.0]), torch.tensor([-1.0, -1.0]), "s", observation_dim=3)
-    learner = CUPLearner(3, 2, SACConfig(hidden=(16,)), CUPConfig(kl_start=0, beta2=1.0), [src])
+    learner = _cup_learner(CUPConfig(kl_start=0, beta2=1.0), [src], hidden=(16,))
     target_critic = learner.critic_target
     # a target critic that knows the source's action is best, so the source is the guidance
-    learner.critic_target = PeakCritic(torch.tanh(torch.tensor([1.0, -1.0])), offsets=(50.0, 50.0))
+    learner.critic_target = StackedPeakCritic(torch.tanh(torch.tensor([1.0, -1.0])), offsets=(50.0, 50.0))
     learner.log_alpha.data.fill_(math.log(1e-4))  # the entropy bonus must not outweigh the critic here
     batch = _cup_batch(learner)
     mean, log_std = learner.actor(batch["obs"])
     reg, info = learner.actor_regularizer(batch, mean, log_std)
     assert info["cup/select/s"].item() == 1.0 and reg.item() > 0
-    reg.backward()
+    reg.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in learner.actor.parameters())
     assert all(p.grad is None for p in learner.critic.parameters())
     assert all(p.grad is None for p in target_critic.parameters())
@@ -221,8 +234,8 @@ def test_kl_gradient_reaches_only_the_actor():
 
 def test_regularizer_off_before_kl_start_and_selection_sums_to_one():
     src = ConstSource(torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.0]), "s", observation_dim=3)
-    learner = CUPLearner(3, 2, SACConfig(hidden=(16,)), CUPConfig(kl_start=100), [src, src.__class__(
-        torch.tensor([1.0, 1.0]), torch.tensor([0.0, 0.0]), "t")])
+    learner = _cup_learner(CUPConfig(kl_start=100), [src, src.__class__(
+        torch.tensor([1.0, 1.0]), torch.tensor([0.0, 0.0]), "t")], hidden=(16,))
     batch = _cup_batch(learner)
     mean, log_std = learner.actor(batch["obs"])
     learner.env_step = 99
@@ -237,13 +250,12 @@ def test_cup_pulls_actor_toward_the_better_source():
     """With a critic that knows source 0 is best, CUP's actor steps move the mean toward it."""
     a_star = torch.tensor([0.6, -0.6])
     good = ConstSource(torch.atanh(a_star), torch.tensor([-1.5, -1.5]), "good", observation_dim=3)
-    learner = CUPLearner(3, 2, SACConfig(hidden=(32,), actor_lr=1e-2), CUPConfig(kl_start=0, beta2=1.0), [good])
-    learner.critic_target = PeakCritic(a_star, offsets=(100.0, 100.0))  # |V| large, so the clip is loose
-    learner.critic = PeakCritic(a_star, offsets=(0.0, 0.0))
-    learner.critic.requires_grad_ = lambda flag: learner.critic  # a parameter-free stand-in critic
+    learner = _cup_learner(CUPConfig(kl_start=0, beta2=1.0), [good], hidden=(32,), actor_lr=1e-2)
+    learner.critic_target = StackedPeakCritic(a_star, offsets=(100.0, 100.0))  # |V| large, so the clip is loose
+    learner.critic = StackedPeakCritic(a_star, offsets=(0.0, 0.0))  # parameter-free: the actor step only reads it
     batch = _cup_batch(learner, 64)
-    before = torch.tanh(learner.actor(batch["obs"])[0]).mean(0)
+    before = torch.tanh(learner.actor(batch["obs"])[0]).mean(1)[0]
     for _ in range(100):
         learner.actor_step(batch)
-    after = torch.tanh(learner.actor(batch["obs"])[0]).mean(0)
+    after = torch.tanh(learner.actor(batch["obs"])[0]).mean(1)[0]
     assert (after - a_star).norm() < (before - a_star).norm() * 0.5

@@ -4,8 +4,8 @@ import torch
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.sources.toy import GoToGoalSource
-from cuprl.training.group import GroupTrainer
-from cuprl.training.loop import Trainer, train
+from cuprl.training.group import GroupOfOne, GroupTrainer
+from cuprl.training.loop import train
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_metrics
 
 
@@ -19,10 +19,10 @@ def cup_cfg(run_dir, **kw):
 
 def test_source_outputs_stored_at_insertion_and_logged(tmp_path):
     src = GoToGoalSource()
-    trainer = Trainer(cup_cfg(tmp_path / "r"), sources=[src])
+    trainer = GroupOfOne(cup_cfg(tmp_path / "r"), sources=[src])  # what `cuprl train --seed 1` runs
     for _ in range(20):
-        trainer.collect()
-    data = trainer.buffer.data
+        trainer.group.collect()  # one env step of every run of the group (this one)
+    data = trainer.member.buffer.data
     mean, log_std = src.distribution(data["obs"][:20])
     torch.testing.assert_close(data["source_mean"][:20, 0], mean)
     torch.testing.assert_close(data["source_log_std"][:20, 0], log_std)

@@ -27,6 +27,7 @@ from torch import nn
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig, preset
 from cuprl.learners import make_learner
+from cuprl.registry import method
 
 PAPER_CUP = {"beta1": 30.0, "beta2": 3e-3, "num_samples": 3, "critic_reduce": "max", "kl_form": "exact",
              "guided_exploration": 0.0}
@@ -79,8 +80,22 @@ def test_learners_see_source_means_clamped_at_the_default_limit(algo):
     cfg = preset("paper", algo)
     cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, hidden=(16, 16)))
     src = ConstSource(torch.tensor([10.0, -0.5]), torch.tensor([-1.0, -1.0]), "saturated")
-    out = make_learner(cfg, 4, 2, [src]).source_outputs(torch.zeros(3, 4))
+    learner = make_learner(cfg, 4, 2, [src])
+    if method(algo).grouped:  # a stacked learner (a group of one run): obs (1, N, D) -> (1, N, n, A)
+        out = {k: v[0] for k, v in learner.source_outputs(torch.zeros(1, 3, 4)).items()}
+    else:
+        out = learner.source_outputs(torch.zeros(3, 4))
     torch.testing.assert_close(out["source_mean"], torch.tensor([[[3.0, -0.5]]]).expand(3, 1, 2))
+
+
+def _relu_mlp(layers, x: torch.Tensor) -> torch.Tensor:
+    """A stacked network's forward written out: x @ W + b per layer, ReLU between (what "ReLU MLP" means)."""
+    w, b = layers[0].flat()
+    h = x.expand(w.shape[0], -1, -1) @ w + b
+    for layer in layers[1:]:
+        w, b = layer.flat()
+        h = torch.relu(h) @ w + b
+    return h
 
 
 @pytest.mark.parametrize("algo", ["sac", "cup"])
@@ -90,13 +105,27 @@ def test_paper_learner_optimisers_networks_and_temperature(algo):
     cfg = preset("paper", algo)
     sources = [ConstSource(torch.zeros(2), torch.zeros(2), "s")] if algo == "cup" else []
     learner = make_learner(cfg, 4, 2, sources)
+    assert learner.runs == 1  # the stacked learner SAC and CUP train with, a group of one run
     for opt in (learner.actor_opt, learner.critic_opt, learner.alpha_opt):
         assert isinstance(opt, torch.optim.Adam)
         for group in opt.param_groups:
             assert group["lr"] == 3e-4 and tuple(group["betas"]) == (0.9, 0.999)
-    for net in (learner.actor, learner.critic):
-        acts = [m for m in net.modules() if isinstance(m, (nn.ReLU, nn.Tanh, nn.ELU, nn.SiLU, nn.LeakyReLU))]
-        assert len(acts) == 3 and all(type(m) is nn.ReLU for m in acts)
+    # the stacked networks apply their activations functionally: their forward must equal a ReLU MLP of
+    # 3 x 400 written out (any other activation, width or depth gives other values)
+    widths = [(layer.weight.shape[-2], layer.weight.shape[-1]) for layer in learner.actor.layers]
+    assert widths == [(4, 400), (400, 400), (400, 400), (400, 4)]
+    assert [tuple(layer.weight.shape[-2:]) for layer in learner.critic.layers] == [(6, 400), (400, 400), (400, 400),
+                                                                                 (400, 1)]
+    obs, act = torch.randn(1, 8, 4), torch.rand(1, 8, 2) * 2 - 1
+    mean, log_std = learner.actor(obs)
+    out = _relu_mlp(learner.actor.layers, obs)
+    torch.testing.assert_close(mean, out[..., :2])
+    torch.testing.assert_close(log_std, out[..., 2:].clamp(-20.0, 2.0))
+    q = _relu_mlp(learner.critic.layers, torch.cat([obs, act], -1).reshape(1, 8, 6))  # (heads, 8, 1)
+    torch.testing.assert_close(learner.critic(obs, act), q.reshape(1, 2, 8))
+    exported = learner.export_actor(0)  # the saved policy format: a plain module with its ReLUs
+    acts = [m for m in exported.modules() if isinstance(m, (nn.ReLU, nn.Tanh, nn.ELU, nn.SiLU, nn.LeakyReLU))]
+    assert len(acts) == 3 and all(type(m) is nn.ReLU for m in acts)
     assert learner.actor.hidden == (400, 400, 400)
     assert learner.target_entropy == -2.0
     assert learner.log_alpha.requires_grad and float(learner.alpha) == pytest.approx(1.0)

@@ -229,7 +229,7 @@ def test_bad_groups_and_seed_lists_are_refused(tmp_path):
     with pytest.raises(CuprlError, match="distinct"):
         check_group([cfg, dataclasses.replace(cfg, run_dir=str(tmp_path / "b"))])
     with pytest.raises(CuprlError, match="one seed per process"):
-        check_group([dataclasses.replace(cfg, algo="multipolar")])
+        check_group([dataclasses.replace(cfg, algo="mamba")])
     assert split_seeds(["--seeds", "0-2,5", "--steps", "9"]) == ([0, 1, 2, 5], ["--steps", "9"])
     assert split_seeds(["--steps", "9"]) == (None, ["--steps", "9"])
     for bad in (["--seeds", "a"], ["--seeds", "1,1"], ["--seeds"], ["--seeds", "0,1", "--seed", "3"]):

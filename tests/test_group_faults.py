@@ -41,7 +41,7 @@ ENV = {**os.environ, "MUJOCO_GL": "egl"}
 DRIVER = r"""
 import os, signal, sys
 moment, at, argv = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-import cuprl.training.loop as loop
+import cuprl.training.run as run
 import cuprl.training.skeleton as sk
 sig = signal.SIGTERM if moment.endswith("-term") else signal.SIGKILL
 moment = moment.removesuffix("-term")
@@ -55,12 +55,12 @@ if moment == "startup":  # seed 0's config.json written; seed 1 locked (and its 
         return real_wc(run_dir, *a, **k)
     sk.write_config = write_config
 elif moment == "step":  # inside an iteration at step AT: seed 0 has stepped its envs, seed 1 not
-    real_step = loop.Trainer.step_envs
+    real_step = run.GroupRun.step_envs
     def step_envs(self, *a, **k):
         if self.step >= at and self.cfg.seed == 1:
             stop()
         return real_step(self, *a, **k)
-    loop.Trainer.step_envs = step_envs
+    run.GroupRun.step_envs = step_envs
 elif moment == "checkpoint":  # seed 0's checkpoint at step AT written, seed 1's not
     real_save = sk.save_checkpoint
     def save_checkpoint(run_dir, step, state):

@@ -18,8 +18,7 @@ import torch
 
 from cuprl import precision
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.learners.cup import CUPLearner
-from cuprl.learners.sac import SACLearner
+from cuprl.learners.grouped import GroupCUP, GroupSAC
 from cuprl.sources.base import RandomSource
 from cuprl.training.loop import train
 
@@ -100,11 +99,11 @@ def test_config_json_records_the_choice_and_resume_keeps_it(monkeypatch, tmp_pat
 
 def test_learners_built_directly_resolve_auto(monkeypatch):
     _force(monkeypatch, True, 0.2)
-    sac = SACLearner(6, 2, SACConfig(hidden=(8,)))
-    cup = CUPLearner(6, 2, SACConfig(hidden=(8,)), CUPConfig(), [RandomSource(6, 2, seed=0)])
+    sac = GroupSAC([0], 6, 2, SACConfig(hidden=(8,)))
+    cup = GroupCUP([0, 1], 6, 2, SACConfig(hidden=(8,)), CUPConfig(), [RandomSource(6, 2, seed=0)])
     assert sac.precision == "fp32" and cup.score_precision == "bf16"  # SAC's networks: fp32 under auto
     _force(monkeypatch, False, 0.2)
-    cup = CUPLearner(6, 2, SACConfig(hidden=(8,)), CUPConfig(), [RandomSource(6, 2, seed=0)])
+    cup = GroupCUP([0], 6, 2, SACConfig(hidden=(8,)), CUPConfig(), [RandomSource(6, 2, seed=0)])
     assert cup.precision == "fp32" and cup.score_precision == "fp32"
 
 

@@ -59,30 +59,43 @@ def test_no_hidden_import_cycles(module, forbidden):
     assert out.strip() == "False", f"importing {module} imports {forbidden}"
 
 
-def _learner(name):
+def _learner(name, seeds=(0, 1)):
+    """The registered learner of `name`: the stacked one for two seeds, or MAMBA's on-policy learner."""
+    from cuprl.learners.grouped import build_group
+
     cfg = preset("cpu", algo=name)
     cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, hidden=(8, 8), batch_size=4))
     sources = load_sources(["random:1", "random:2"], 4, 2, "cpu") if registry.method(name).uses_sources else []
     torch.manual_seed(0)
+    if registry.method(name).grouped:
+        return build_group(name, list(seeds), cfg, 4, 2, sources)
     return build_learner(cfg, 4, 2, sources)
 
 
 @pytest.mark.parametrize("name", registry.ALGOS)
 def test_learners_implement_the_contract_and_keep_no_hidden_state(name):
+    """Every off-policy method has a stacked learner (the one path, issue #31) that implements the contract
+    with the run axis first, and its hooks create no attribute (state passes only through arguments, return
+    values and `run_state`)."""
+    m = registry.method(name)
     learner = _learner(name)
-    if registry.method(name).on_policy:
+    if m.on_policy:
         assert isinstance(learner, OnPolicyLearner)
         return
+    assert m.grouped, f"{name} has no stacked learner"
     assert isinstance(learner, OffPolicyLearner)
     learner.env_step = 10**9
     before = set(vars(learner))
-    obs = torch.randn(4, 4)
+    obs = torch.randn(2, 4, 4)  # (R, N, D)
     extras = learner.source_outputs(obs) if learner.uses_sources else {}
-    action = learner.behaviour_action(obs, extras, np.random.default_rng(0))
-    fields = {**extras, **learner.observe_step(obs, action, obs + 0.1, obs + 0.1, torch.zeros(4, dtype=torch.bool),
-                                                True)}
-    batch = {"obs": obs, "action": action, "reward": torch.randn(4), "next_obs": obs + 0.1,
-             "terminated": torch.zeros(4), **fields}
+    action = learner.behaviour_action(obs, extras, [np.random.default_rng(0), np.random.default_rng(1)])
+    assert action.shape == (2, 4, 2)
+    observed = learner.observe_step(obs, action, obs + 0.1, obs + 0.1, torch.zeros(2, 4, dtype=torch.bool), True) \
+        if learner.observes_steps else {}
+    fields = {**extras, **observed}
+    batch = {"obs": obs, "action": action, "reward": torch.randn(2, 4), "next_obs": obs + 0.1,
+             "terminated": torch.zeros(2, 4), **fields}
     assert set(fields) == set(learner.extra_fields())
-    learner.update(batch)
+    info = learner.update(batch)
+    assert all(v.shape == (2,) for v in info.values()), {k: tuple(v.shape) for k, v in info.items()}
     assert set(vars(learner)) == before, f"hooks created attributes {set(vars(learner)) - before}"

@@ -26,7 +26,8 @@ from cuprl.config import SACConfig, TrainConfig
 from cuprl.errors import CuprlError
 from cuprl.policies.export import load_policy, read_card, save_policy, sha256_file
 from cuprl.policies.networks import TanhGaussianActor
-from cuprl.training.loop import Trainer, train
+from cuprl.training.group import GroupOfOne
+from cuprl.training.loop import train
 from cuprl.training.rundir import (
     MetricsCSV,
     checkpoints,
@@ -137,7 +138,7 @@ def test_an_empty_run_dir_is_refused(tmp_path, capsys, monkeypatch):
     refused(["train", "--run-dir", "", "--resume"], capsys, "--run-dir")
     assert not (tmp_path / "runs").exists()
     with pytest.raises(CuprlError, match="--run-dir"):
-        Trainer(tiny(""))
+        GroupOfOne(tiny(""))
 
 
 # ----- weights dtypes -------------------------------------------------------------------------------
@@ -238,7 +239,7 @@ def test_a_run_directory_in_use_is_refused_naming_the_holder(tmp_path, capsys):
                 str(d), f"pid {holder.pid}")
         refused(["train", *TINY, "--run-dir", str(d)], capsys, str(d), f"pid {holder.pid}")
         with pytest.raises(CuprlError, match=f"pid {holder.pid}"):
-            Trainer(tiny(d, steps=300, resume=True))
+            GroupOfOne(tiny(d, steps=300, resume=True))
         assert (d / "metrics.csv").read_bytes() == before
     finally:
         holder.kill()
@@ -263,7 +264,7 @@ def test_a_new_run_into_a_folder_in_use_is_refused(tmp_path, capsys):
 
 def test_the_lock_is_released_after_a_library_run_and_a_refused_start(tmp_path):
     d = tmp_path / "run"
-    Trainer(tiny(d, steps=150)).run()
+    GroupOfOne(tiny(d, steps=150)).run()
     with pytest.raises(CuprlError, match="needs --sources"):
         train(tiny(tmp_path / "other", algo="cup"))
     assert not (tmp_path / "other").exists()
@@ -365,7 +366,7 @@ def test_the_buffer_finds_its_oldest_non_finite_row_across_the_ring():
 
 
 def test_the_precision_hint_only_for_bf16_runs(tmp_path):
-    trainer = Trainer(tiny(tmp_path / "run", sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32")))
+    trainer = GroupOfOne(tiny(tmp_path / "run", sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"))).member
     with pytest.raises(CuprlError) as e:
         trainer.stop_non_finite(["loss/critic"])
     assert "learning rate" in str(e.value) and "--sac.precision" not in str(e.value)

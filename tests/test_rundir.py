@@ -8,7 +8,8 @@ import torch
 
 from cuprl.config import SACConfig, TrainConfig
 from cuprl.errors import CuprlError
-from cuprl.training.loop import Trainer, prepare_run_dir
+from cuprl.training.group import GroupOfOne, GroupTrainer
+from cuprl.training.loop import prepare_run_dir
 from cuprl.training.rundir import (
     checkpoint_dir,
     checkpoints,
@@ -69,7 +70,7 @@ def tiny(run_dir, **kw) -> TrainConfig:
 
 def test_stale_temp_files_removed_on_resume(tmp_path):
     d = tmp_path / "run"
-    Trainer(tiny(d)).run()
+    GroupOfOne(tiny(d)).run()
     stale = [d / ".metrics.csv.abc123.tmp", checkpoint_dir(d) / ".step_0000000450.pt.xyz.tmp"]
     mine = d / ".notes.tmp"  # not a cuprl temp file: kept
     for p in (*stale, mine):
@@ -84,17 +85,18 @@ def test_stale_temp_files_removed_on_resume(tmp_path):
 def test_failed_start_leaves_no_run_dir(tmp_path):
     d = tmp_path / "run"
     with pytest.raises(CuprlError):
-        Trainer(tiny(d, algo="cup", sources=("zoo:no-such-task-v3",)))
+        GroupOfOne(tiny(d, algo="cup", sources=("zoo:no-such-task-v3",)))
     assert not d.exists()
 
 
 def test_non_finite_state_is_not_checkpointed(tmp_path):
     d = tmp_path / "run"
-    trainer = Trainer(tiny(d))
+    group = GroupTrainer([tiny(d)])
+    trainer = group.members[0]
     trainer.step = 100
     trainer.save()
     with torch.no_grad():
-        next(trainer.learner.actor.parameters()).fill_(float("inf"))
+        next(group.learner.actor.parameters()).fill_(float("inf"))
     trainer.step = 200
     with pytest.raises(CuprlError, match=r"non-finite actor\..* step_0000000100\.pt is kept"):
         trainer.save()

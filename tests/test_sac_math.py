@@ -1,4 +1,5 @@
-"""SAC's loss pieces against hand computations and torch.distributions (independent code paths)."""
+"""SAC's loss pieces against hand computations and torch.distributions (independent code paths), and the
+stacked learner's (GroupSAC, the one SAC trains with) steps touching only what they should."""
 
 import math
 
@@ -7,8 +8,8 @@ from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
 from cuprl.config import SACConfig
+from cuprl.learners.grouped import GroupSAC
 from cuprl.learners.sac import (
-    SACLearner,
     critic_loss,
     sac_actor_loss,
     soft_bellman_target,
@@ -79,39 +80,53 @@ def test_q_ensemble_heads_are_independent_networks():
         torch.testing.assert_close(out[h], looped)
 
 
+RUNS = 2  # two stacked runs: each step's effect is checked on both runs' slices
+
+
 def _batch(b=32, obs_dim=6, act_dim=2):
     return {
-        "obs": torch.randn(b, obs_dim),
-        "action": torch.rand(b, act_dim) * 2 - 1,
-        "reward": torch.randn(b),
-        "next_obs": torch.randn(b, obs_dim),
-        "terminated": torch.zeros(b),
+        "obs": torch.randn(RUNS, b, obs_dim),
+        "action": torch.rand(RUNS, b, act_dim) * 2 - 1,
+        "reward": torch.randn(RUNS, b),
+        "next_obs": torch.randn(RUNS, b, obs_dim),
+        "terminated": torch.zeros(RUNS, b),
     }
+
+
+def _learner(cfg: SACConfig) -> GroupSAC:
+    return GroupSAC(list(range(RUNS)), 6, 2, cfg)
 
 
 def _params(module):
     return [p.detach().clone() for p in module.parameters()]
 
 
+def _moved_every_run(before, module) -> bool:
+    """Some parameter of every run changed (the run axis is first in every stacked parameter)."""
+    return all(any(not torch.equal(a[r], b[r]) for a, b in zip(before, _params(module), strict=True))
+               for r in range(RUNS))
+
+
 def test_actor_step_leaves_critic_untouched():
-    learner = SACLearner(6, 2, SACConfig(hidden=(32, 32)))
-    before = _params(learner.critic)
+    learner = _learner(SACConfig(hidden=(32, 32)))
+    before, actor_before = _params(learner.critic), _params(learner.actor)
     learner.actor_step(_batch())
     assert all(torch.equal(a, b) for a, b in zip(before, _params(learner.critic), strict=True))
     assert all(p.grad is None or not p.grad.abs().sum() for p in learner.critic.parameters())
+    assert _moved_every_run(actor_before, learner.actor)
 
 
 def test_critic_step_leaves_actor_untouched_and_moves_critic():
-    learner = SACLearner(6, 2, SACConfig(hidden=(32, 32)))
+    learner = _learner(SACConfig(hidden=(32, 32)))
     actor_before, critic_before = _params(learner.actor), _params(learner.critic)
     learner.critic_step(_batch())
     assert all(torch.equal(a, b) for a, b in zip(actor_before, _params(learner.actor), strict=True))
     assert all(p.grad is None for p in learner.actor.parameters())
-    assert not all(torch.equal(a, b) for a, b in zip(critic_before, _params(learner.critic), strict=True))
+    assert _moved_every_run(critic_before, learner.critic)
 
 
 def test_target_step_is_polyak_average():
-    learner = SACLearner(6, 2, SACConfig(hidden=(8,), tau=0.25))
+    learner = _learner(SACConfig(hidden=(8,), tau=0.25))
     with torch.no_grad():
         for p in learner.critic.parameters():
             p.add_(1.0)
@@ -122,6 +137,9 @@ def test_target_step_is_polyak_average():
 
 
 def test_bf16_update_runs_and_stays_finite():
-    learner = SACLearner(6, 2, SACConfig(hidden=(32, 32), precision="bf16"))
+    learner = _learner(SACConfig(hidden=(32, 32), precision="bf16"))
+    critic_before = _params(learner.critic)
     info = learner.update(_batch())
-    assert all(torch.isfinite(v).all() for v in info.values())
+    assert {"loss/critic", "loss/actor", "loss/alpha", "train/alpha", "train/entropy"} <= set(info)
+    assert all(v.shape == (RUNS,) and torch.isfinite(v).all() for v in info.values())
+    assert learner.num_updates == 1 and _moved_every_run(critic_before, learner.critic)

@@ -21,14 +21,16 @@ def _spec(tmp_path: Path, algo: str, seed: int, **kw) -> RunSpec:
 
 
 def test_runs_differing_only_in_seed_share_a_job(tmp_path):
-    specs = [_spec(tmp_path, a, s) for s in range(3) for a in ("cup", "sac", "multipolar")]
+    specs = [_spec(tmp_path, a, s) for s in range(3) for a in ("cup", "sac", "multipolar", "mamba")]
     specs.append(dataclasses.replace(_spec(tmp_path, "sac", 9), variant="sac-long",
                                      config=dataclasses.replace(_spec(tmp_path, "sac", 9).config, steps=2000)))
     by_key = {s.key: s for s in specs}
     record: dict = {}
     jobs = pack_jobs(by_key, list(by_key), workers=2, group_size=12, record=record)
     assert [[by_key[k].seed for k in job] for job in jobs if by_key[job[0]].config.algo == "cup"] == [[0, 1, 2]]
-    assert [len(job) for job in jobs if by_key[job[0]].config.algo == "multipolar"] == [1, 1, 1]  # not stacked
+    assert [[by_key[k].seed for k in job] for job in jobs if by_key[job[0]].config.algo == "multipolar"] == \
+        [[0, 1, 2]]  # every off-policy method stacks (issue #31)
+    assert [len(job) for job in jobs if by_key[job[0]].config.algo == "mamba"] == [1, 1, 1]  # on-policy: not stacked
     assert any(job == [specs[-1].key] for job in jobs)  # other settings: a job of its own
     assert sorted(k for job in jobs for k in job) == sorted(by_key)
     # one core per job where there are few runs: 6 seeds on 2 workers -> two jobs of 3
@@ -37,7 +39,8 @@ def test_runs_differing_only_in_seed_share_a_job(tmp_path):
     # and never more per process than this machine runs fastest
     assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=2)] == [2, 2, 2]
     assert [len(j) for j in pack_jobs(six, list(six), workers=1, group_size=lambda cfg, most: 1)] == [1] * 6
-    assert record == {"cuprl/PointGoal-v0 cup (3 seeds)": 3, "cuprl/PointGoal-v0 sac (3 seeds)": 3}
+    assert record == {"cuprl/PointGoal-v0 cup (3 seeds)": 3, "cuprl/PointGoal-v0 sac (3 seeds)": 3,
+                      "cuprl/PointGoal-v0 multipolar (3 seeds)": 3}
 
 
 def test_the_group_size_probe_times_the_runs_shapes(monkeypatch):

@@ -1,15 +1,18 @@
 """The wiring between the tested pure functions and the trainer, against independent computations.
 
-`SACLearner.update` on tiny networks and a hand-made batch: the critic, actor and temperature losses and the
-target critics are recomputed from deep copies taken before the update, with the same noise (the torch
-generator state is saved and replayed), tanh-Gaussian log-probabilities from torch.distributions, and
-each plausible wiring slip (online critic in the Bellman target, alpha or `terminated` dropped there, the
-actor scored by the target critic, no Polyak step) is shown to move the value far beyond the tolerance.
+`GroupSAC.update` (the stacked learner SAC and CUP train with; one run, batches (1, B, ...)) on tiny networks and
+a hand-made batch: the critic, actor and temperature losses and the target critics are recomputed from copies of
+the weights taken before the update, with networks written out as plain matmuls and ReLUs (not cuprl's
+modules), the same noise (the run's generator state is saved and replayed), tanh-Gaussian log-probabilities
+from torch.distributions, and each plausible wiring slip (online critic in the Bellman target, alpha or
+`terminated` dropped there, the actor scored by the target critic, no Polyak step) is shown to move the value
+far beyond the tolerance.
 
-The trainer on a small terminating test env (doubles.EdgeWalkEnv, which records what it returned): the
-buffer holds exactly the env's transitions (the final observation as next_obs where an episode ended,
-terminated where it terminated, not where it was truncated), CUP's stored source outputs are the sources
-at the stored obs (not next_obs), and a terminal row's Bellman target is its reward alone.
+The group trainer (`GroupTrainer`, two seeds) on a small terminating test env (doubles.EdgeWalkEnv, which
+records what it returned): the buffer holds exactly the env's transitions (the final observation as next_obs
+where an episode ended, terminated where it terminated, not where it was truncated), CUP's stored source
+outputs are the sources at the stored obs (not next_obs), and a terminal row's Bellman target is its reward
+alone.
 
 CUP's collection and preview: `behaviour_action` with guided exploration 0, 1 and 0.5 against a replay
 of its draws, and a CUP run with `cup.preview_every` 0 and 1 trains identically before kl_start.
@@ -28,10 +31,8 @@ from doubles import EDGE_WALK, EDGE_WALK_STEPS, ConstSource, LinearSource
 from torch import nn
 
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.learners.cup import CUPLearner
-from cuprl.learners.sac import SACLearner
+from cuprl.learners.grouped import GroupCUP, GroupSAC
 from cuprl.training.group import GroupTrainer
-from cuprl.training.loop import Trainer
 from cuprl.training.rundir import WALL_CLOCK_COLUMNS, read_metrics
 
 TOL = dict(rtol=1e-5, atol=1e-6)
@@ -47,7 +48,7 @@ def params(module: nn.Module) -> list[torch.Tensor]:
     return [p.detach().clone() for p in module.parameters()]
 
 
-# ----- SACLearner.update ------------------------------------------------------------------------------
+# ----- GroupSAC.update ------------------------------------------------------------------------------
 SAC_CFG = SACConfig(hidden=(8,), batch_size=6, gamma=0.9, tau=0.1, init_temperature=0.3, precision="fp32")
 BATCH = {
     "obs": torch.tensor([[0.5, -1.0, 0.2], [1.5, 0.3, -0.7], [-0.4, 0.8, 1.1],
@@ -60,35 +61,67 @@ BATCH = {
 }
 
 
-def sac_learner() -> SACLearner:
-    torch.manual_seed(11)
-    learner = SACLearner(3, 2, SAC_CFG)
+def stacked(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The one run's batch with the run axis, (1, B, ...)."""
+    return {k: v[None].clone() for k, v in batch.items()}
+
+
+def sac_learner() -> GroupSAC:
+    learner = GroupSAC([11], 3, 2, SAC_CFG)
+    g = torch.Generator().manual_seed(11)
     with torch.no_grad():  # the two critics start equal: make them differ, or a swap could not show
         for p in learner.critic.parameters():
-            p.add_(0.5 * torch.randn_like(p))
+            p.add_(0.5 * torch.randn(p.shape, generator=g))
     return learner
+
+
+def weights(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Run 0's (weight, bias) per layer of a stacked network, detached copies: weight ([heads,] in, out)."""
+    return [(layer.weight[0].detach().clone(), layer.bias[0].detach().clone()) for layer in module.layers]
+
+
+def mlp(ws: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    """x @ W + b per layer, ReLU between; x (B, in) or broadcast over heads: (heads, B, out) for head weights."""
+    for i, (w, b) in enumerate(ws):
+        x = x @ w + b
+        if i < len(ws) - 1:
+            x = torch.relu(x)
+    return x
+
+
+def actor_dist(ws, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    mean, log_std = mlp(ws, obs).chunk(2, dim=-1)
+    return mean, log_std.clamp(SAC_CFG.log_std_min, SAC_CFG.log_std_max)
+
+
+def q_heads(ws, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """(heads, B): every head's Q at (obs, action)."""
+    return mlp(ws, torch.cat([obs, action], -1)).squeeze(-1)
 
 
 def test_sac_update_against_an_independent_computation():
     learner = sac_learner()
-    actor0, critic0, target0 = (copy.deepcopy(m) for m in (learner.actor, learner.critic, learner.critic_target))
+    actor0, critic0, target0 = (weights(m) for m in (learner.actor, learner.critic, learner.critic_target))
     log_alpha0 = float(learner.log_alpha.detach())
-    rng = torch.get_rng_state()
-    info = learner.update({k: v.clone() for k, v in BATCH.items()})
-    torch.set_rng_state(rng)
-    eps_next, eps_now = torch.randn(6, 2), torch.randn(6, 2)  # the update's two draws: a' ~ pi(s'), then a ~ pi(s)
-    critic1 = learner.critic  # after its Adam step; the actor step scores with it
+    noise = torch.Generator().set_state(learner.generators[0].get_state())  # the run's draws, replayed
+    info = learner.update(stacked(BATCH))
+    eps_next, eps_now = torch.randn(6, 2, generator=noise), torch.randn(6, 2, generator=noise)  # a' ~ pi(s'), a ~ pi(s)
+    assert torch.equal(noise.get_state(), learner.generators[0].get_state()), "the update drew exactly these two"
+    assert all(v.shape == (1,) for v in info.values())
+    info = {k: v[0] for k, v in info.items()}
+    critic1 = weights(learner.critic)  # after its Adam step; the actor step scores with it
     alpha, gamma = math.exp(log_alpha0), SAC_CFG.gamma
     b = {k: v.double() for k, v in BATCH.items()}
+    f64 = lambda ws: [(w.double(), bias.double()) for w, bias in ws]  # noqa: E731
 
     with torch.no_grad():
-        mean, log_std = actor0(BATCH["next_obs"])
-        u_next = mean + log_std.exp() * eps_next
+        mean, log_std = actor_dist(f64(actor0), b["next_obs"])
+        u_next = mean + log_std.exp() * eps_next.double()
         logp_next = tanh_normal_log_prob(u_next, mean, log_std)
-        q_online_now = critic0(BATCH["obs"], BATCH["action"]).double()
+        q_online_now = q_heads(f64(critic0), b["obs"], b["action"])
 
-        def critic_loss(q_net: nn.Module, alpha_: float, terminated: torch.Tensor) -> torch.Tensor:
-            next_v = q_net(BATCH["next_obs"], torch.tanh(u_next)).double().min(0).values - alpha_ * logp_next
+        def critic_loss(q_ws, alpha_: float, terminated: torch.Tensor) -> torch.Tensor:
+            next_v = q_heads(f64(q_ws), b["next_obs"], torch.tanh(u_next)).min(0).values - alpha_ * logp_next
             y = b["reward"] + gamma * (1.0 - terminated) * next_v
             return (q_online_now - y).pow(2).mean(1).sum()
 
@@ -100,26 +133,26 @@ def test_sac_update_against_an_independent_computation():
         for slip, value in slips.items():
             assert abs(float(value - want)) > 1e3 * TOL["rtol"] * abs(float(want)), slip
 
-    # the critic took one Adam step on exactly that loss (autograd through a copy of the critic from before)
-    mine = copy.deepcopy(critic0)
-    opt = torch.optim.Adam(mine.parameters(), lr=SAC_CFG.critic_lr)
+    # the critic took one Adam step on exactly that loss (autograd through leaf copies of its weights from before)
+    mine = [(w.clone().requires_grad_(True), bias.clone().requires_grad_(True)) for w, bias in critic0]
+    opt = torch.optim.Adam([t for pair in mine for t in pair], lr=SAC_CFG.critic_lr)
     with torch.no_grad():
-        u_next_f, logp_next_f = u_next.float(), logp_next.float()
-        y = BATCH["reward"] + gamma * (1 - BATCH["terminated"]) * (
-            target0(BATCH["next_obs"], torch.tanh(u_next_f)).min(0).values - alpha * logp_next_f)
-    (mine(BATCH["obs"], BATCH["action"]) - y).pow(2).mean(1).sum().backward()
+        y = (BATCH["reward"] + gamma * (1 - BATCH["terminated"]) * (
+            q_heads(target0, BATCH["next_obs"], torch.tanh(u_next.float())).min(0).values - alpha * logp_next.float()))
+    (q_heads(mine, BATCH["obs"], BATCH["action"]) - y).pow(2).mean(1).sum().backward()
     opt.step()
-    for p_mine, p_learner in zip(params(mine), params(critic1), strict=True):
-        torch.testing.assert_close(p_learner, p_mine, rtol=1e-4, atol=1e-6)
+    for (w_mine, b_mine), (w_learner, b_learner) in zip(mine, critic1, strict=True):
+        torch.testing.assert_close(w_learner, w_mine.detach(), rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(b_learner, b_mine.detach(), rtol=1e-4, atol=1e-6)
 
     # actor: alpha * log pi(a|s) - min_h Q_h(s, a) with the online critic (after its step), a ~ pi(s)
     with torch.no_grad():
-        mean, log_std = actor0(BATCH["obs"])
-        u_now = mean + log_std.exp() * eps_now
+        mean, log_std = actor_dist(f64(actor0), b["obs"])
+        u_now = mean + log_std.exp() * eps_now.double()
         logp_now = tanh_normal_log_prob(u_now, mean, log_std)
 
-        def actor_loss(q_net: nn.Module) -> torch.Tensor:
-            return (alpha * logp_now - q_net(BATCH["obs"], torch.tanh(u_now)).double().min(0).values).mean()
+        def actor_loss(q_ws) -> torch.Tensor:
+            return (alpha * logp_now - q_heads(f64(q_ws), b["obs"], torch.tanh(u_now)).min(0).values).mean()
 
         want = actor_loss(critic1)
         torch.testing.assert_close(info["loss/actor"].double(), want, **TOL)
@@ -130,9 +163,11 @@ def test_sac_update_against_an_independent_computation():
 
     # target critics: one Polyak step of tau toward the critic after its update
     tau = SAC_CFG.tau
-    for old, new, online in zip(params(target0), params(learner.critic_target), params(critic1), strict=True):
-        torch.testing.assert_close(new, old + tau * (online - old), rtol=1e-5, atol=1e-7)
-        assert not torch.allclose(new, old, rtol=0, atol=1e-4)  # it moved
+    for (w_old, b_old), (w_new, b_new), (w_on, b_on) in zip(target0, weights(learner.critic_target), critic1,
+                                                            strict=True):
+        for old, new, online in ((w_old, w_new, w_on), (b_old, b_new, b_on)):
+            torch.testing.assert_close(new, old + tau * (online - old), rtol=1e-5, atol=1e-7)
+            assert not torch.allclose(new, old, rtol=0, atol=1e-4)  # it moved
 
 
 def test_terminal_rows_do_not_bootstrap_time_limit_rows_do():
@@ -141,11 +176,12 @@ def test_terminal_rows_do_not_bootstrap_time_limit_rows_do():
     learner = sac_learner()
     terminal = {**BATCH, "terminated": torch.ones(6)}
     with torch.no_grad():
-        want = (learner.critic(BATCH["obs"], BATCH["action"]) - BATCH["reward"]).pow(2).mean(1).sum()
+        want = (q_heads(weights(learner.critic), BATCH["obs"], BATCH["action"]) - BATCH["reward"]).pow(2).mean(1).sum()
     garbage = {**terminal, "next_obs": torch.full((6, 3), 1e3)}
-    got = copy.deepcopy(learner).critic_step(garbage)["loss/critic"]
+    got = copy.deepcopy(learner).critic_step(stacked(garbage))["loss/critic"][0]
     torch.testing.assert_close(got, want, **TOL)
-    bootstrapped = copy.deepcopy(learner).critic_step({**BATCH, "terminated": torch.zeros(6)})["loss/critic"]
+    bootstrapped = copy.deepcopy(learner).critic_step(stacked({**BATCH, "terminated": torch.zeros(6)}))
+    bootstrapped = bootstrapped["loss/critic"][0]
     assert abs(float(bootstrapped - want)) > 1e-2
 
 
@@ -158,21 +194,17 @@ def edge_cfg(run_dir, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-@pytest.fixture(scope="module", params=["one-run Trainer", "GroupTrainer"])
-def edge_run(tmp_path_factory, request):
+@pytest.fixture(scope="module")
+def edge_run(tmp_path_factory):
     """A finished CUP run (with a trainable linear source: its outputs differ at obs and next_obs) on the
-    terminating test env; CUP stores everything SAC stores, plus the sources' outputs. Both trainers: the
-    one-run `Trainer` (the baselines' path) and the stacked `GroupTrainer` (SAC's and CUP's; two seeds)."""
+    terminating test env; CUP stores everything SAC stores, plus the sources' outputs. Run 0 of a stacked
+    `GroupTrainer` of two seeds (the path SAC and CUP train on)."""
     cfg = edge_cfg(tmp_path_factory.mktemp("edge") / "run", algo="cup", cup=CUPConfig(kl_start=200,
                                                                                        score_precision="fp32"))
     sources = [LinearSource("lin", observation_dim=4, seed=3)]
-    if request.param == "GroupTrainer":
-        group = GroupTrainer([cfg, dataclasses.replace(cfg, seed=cfg.seed + 1, run_dir=f"{cfg.run_dir}-b")], sources)
-        group.run()
-        return group.members[0]
-    trainer = Trainer(cfg, sources=sources)
-    trainer.run()
-    return trainer
+    group = GroupTrainer([cfg, dataclasses.replace(cfg, seed=cfg.seed + 1, run_dir=f"{cfg.run_dir}-b")], sources)
+    group.run()
+    return group.members[0]
 
 
 def test_the_buffer_holds_what_the_env_returned(edge_run):
@@ -219,19 +251,12 @@ def test_a_stored_terminal_row_targets_its_reward_alone(edge_run):
     assert len(rows) >= 5
     batch = {k: v[rows] for k, v in data.items()}
     scrambled = {**batch, "next_obs": batch["next_obs"].flip(0) * 3.0}
-    group = getattr(edge_run, "_group", None)
-    if group is None:  # the one-run learner
-        learner = copy.deepcopy(edge_run.learner)
-        with torch.no_grad():
-            want = (learner.critic(batch["obs"], batch["action"]) - batch["reward"]).pow(2).mean(1).sum()
-        got = learner.critic_step(scrambled)["loss/critic"]
-    else:  # the stacked learner of the group: run 0 gets these rows (the other run the same)
-        learner = copy.deepcopy(group.learner)
-        runs = learner.runs
-        with torch.no_grad():
-            q = learner.critic(batch["obs"].expand(runs, -1, -1), batch["action"].expand(runs, -1, -1))[0]
-            want = (q - batch["reward"]).pow(2).mean(1).sum()
-        got = learner.critic_step({k: v.expand(runs, *v.shape) for k, v in scrambled.items()})["loss/critic"][0]
+    learner = copy.deepcopy(edge_run._group.learner)  # the stacked learner: run 0 gets these rows (run 1 the same)
+    runs = learner.runs
+    with torch.no_grad():
+        q = learner.critic(batch["obs"].expand(runs, -1, -1), batch["action"].expand(runs, -1, -1))[0]
+        want = (q - batch["reward"]).pow(2).mean(1).sum()
+    got = learner.critic_step({k: v.expand(runs, *v.shape) for k, v in scrambled.items()})["loss/critic"][0]
     torch.testing.assert_close(got, want, **TOL)
 
 
@@ -239,44 +264,49 @@ def test_a_stored_terminal_row_targets_its_reward_alone(edge_run):
 SRC_MEAN, SRC_LOG_STD = torch.tensor([2.0, -2.0]), torch.tensor([-2.0, -2.0])
 
 
-def guided_learner(p: float, prefer: str) -> CUPLearner:
-    """A CUP learner whose target critic (both heads) is -20 |a - a*|^2, a* = tanh(source mean) when it
-    prefers the source, a* = 0 (the untrained policy's mean region) when it prefers the target."""
-    torch.manual_seed(5)
-    learner = CUPLearner(4, 2, SACConfig(hidden=(8,), precision="fp32"),
-                         CUPConfig(guided_exploration=p, score_precision="fp32", num_samples=3),
-                         [ConstSource(SRC_MEAN, SRC_LOG_STD, "far")])
+def guided_learner(p: float, prefer: str) -> GroupCUP:
+    """A CUP learner (one run) whose target critic (both heads) is -20 |a - a*|^2, a* = tanh(source mean) when
+    it prefers the source, a* = 0 (the untrained policy's mean region) when it prefers the target."""
+    learner = GroupCUP([5], 4, 2, SACConfig(hidden=(8,), precision="fp32"),
+                       CUPConfig(guided_exploration=p, score_precision="fp32", num_samples=3),
+                       [ConstSource(SRC_MEAN, SRC_LOG_STD, "far")])
     best = torch.tanh(SRC_MEAN) if prefer == "source" else torch.zeros(2)
 
-    def q(obs, action, dtype=torch.float32):
+    def q(obs, action, dtype=torch.float32):  # (R, *batch, .) -> (R, heads, *batch), as StackedQ.evaluate
         v = -20.0 * (action - best).pow(2).sum(-1)
-        return torch.stack([v, v])
+        return torch.stack([v, v], dim=1)
 
     learner.critic_target.evaluate = q
     return learner
 
 
-def replay_draws(learner: CUPLearner, obs: torch.Tensor, rng_state: torch.Tensor):
-    """behaviour_action's torch draws, in order: the policy's sample, the scoring noise, the guidance's sample."""
-    torch.set_rng_state(rng_state)
-    eps_policy = torch.randn(obs.shape[0], 2)
-    torch.randn(learner.cup.num_samples, obs.shape[0], 2, 2)
-    eps_guide = torch.randn(obs.shape[0], 2)
+def replay_draws(learner: GroupCUP, obs: torch.Tensor, noise_state: torch.Tensor):
+    """behaviour_action's draws from the run's generator, in order: the policy's sample, the scoring noise, the
+    guidance's sample (obs (N, D) without the run axis)."""
+    g = torch.Generator().set_state(noise_state)
+    eps_policy = torch.randn(obs.shape[0], 2, generator=g)
+    torch.randn(learner.cup.num_samples, obs.shape[0], 2, 2, generator=g)
+    eps_guide = torch.randn(obs.shape[0], 2, generator=g)
     with torch.no_grad():
-        mean, log_std = learner.actor(obs)
-    return torch.tanh(mean + log_std.exp() * eps_policy), mean, log_std, eps_guide
+        mean, log_std = learner.actor(obs[None])
+    return torch.tanh(mean[0] + log_std[0].exp() * eps_policy), mean[0], log_std[0], eps_guide
 
 
 OBS = torch.randn(16, 4, generator=torch.Generator().manual_seed(8))
 
 
+def behave(learner: GroupCUP, rng: np.random.Generator) -> torch.Tensor:
+    """The one run's executed actions at OBS, (N, A)."""
+    obs = OBS[None]
+    return learner.behaviour_action(obs, learner.source_outputs(obs), [rng])[0]
+
+
 @pytest.mark.parametrize("prefer", ["source", "target"])
 def test_guided_exploration_one_acts_with_the_guidance_sample(prefer):
     learner = guided_learner(1.0, prefer)
-    extras = learner.source_outputs(OBS)
-    rng_state = torch.get_rng_state()
-    action = learner.behaviour_action(OBS, extras, np.random.default_rng(0))
-    own, mean, log_std, eps = replay_draws(learner, OBS, rng_state)
+    noise_state = learner.generators[0].get_state()
+    action = behave(learner, np.random.default_rng(0))
+    own, mean, log_std, eps = replay_draws(learner, OBS, noise_state)
     if prefer == "source":
         want = torch.tanh(SRC_MEAN + SRC_LOG_STD.exp() * eps)
         assert (action - torch.tanh(SRC_MEAN)).abs().max() < 0.05  # near the source's mean action
@@ -288,22 +318,20 @@ def test_guided_exploration_one_acts_with_the_guidance_sample(prefer):
 
 def test_guided_exploration_zero_is_the_policy_sample():
     learner = guided_learner(0.0, "source")
-    extras = learner.source_outputs(OBS)
-    rng, rng_state = np.random.default_rng(0), torch.get_rng_state()
-    action = learner.behaviour_action(OBS, extras, rng)
-    own = replay_draws(learner, OBS, rng_state)[0]
+    rng, noise_state = np.random.default_rng(0), learner.generators[0].get_state()
+    action = behave(learner, rng)
+    own = replay_draws(learner, OBS, noise_state)[0]
     torch.testing.assert_close(action, own, rtol=0, atol=1e-6)
-    torch.set_rng_state(rng_state)
-    torch.testing.assert_close(action, learner.act(OBS), rtol=0, atol=0)
+    learner.generators[0].set_state(noise_state)
+    torch.testing.assert_close(action, learner.act(OBS[None])[0], rtol=0, atol=0)
     assert rng.bit_generator.state == np.random.default_rng(0).bit_generator.state  # no uniform drawn
 
 
 def test_guided_exploration_half_picks_rows_by_one_uniform_each():
     learner = guided_learner(0.5, "source")
-    extras = learner.source_outputs(OBS)
-    rng_state = torch.get_rng_state()
-    action = learner.behaviour_action(OBS, extras, np.random.default_rng(4))
-    own, _, _, eps = replay_draws(learner, OBS, rng_state)
+    noise_state = learner.generators[0].get_state()
+    action = behave(learner, np.random.default_rng(4))
+    own, _, _, eps = replay_draws(learner, OBS, noise_state)
     guided = torch.as_tensor(np.random.default_rng(4).random(16) < 0.5)
     assert 3 <= int(guided.sum()) <= 13
     torch.testing.assert_close(action[guided], torch.tanh(SRC_MEAN + SRC_LOG_STD.exp() * eps)[guided], rtol=0,
@@ -315,21 +343,20 @@ def test_guided_exploration_half_picks_rows_by_one_uniform_each():
 SELECTION = ("cup/select/", "cup/ea", "cup/weight")
 
 
-def preview_run(run_dir, every: int, grouped: bool) -> tuple[list[dict[str, float]], dict]:
+def preview_run(run_dir, every: int) -> tuple[list[dict[str, float]], dict]:
     cfg = TrainConfig(task="cuprl/PointGoal-v0", algo="cup", steps=400, seed=4, run_dir=str(run_dir),
                       random_steps=150, eval_every=200, eval_episodes=2, buffer_size=2000, progress=False,
                       sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"),
                       cup=CUPConfig(kl_start=10_000, preview_every=every, score_precision="fp32"))
     sources = [LinearSource("lin", observation_dim=4, seed=1)]
-    trainer = GroupTrainer([cfg], sources).members[0] if grouped else Trainer(cfg, sources=sources)
-    (trainer._group if grouped else trainer).run()
-    return read_metrics(run_dir), trainer.learner.state_dict()
+    group = GroupTrainer([cfg], sources)  # the group of one: what `cuprl train --seed 4` runs
+    group.run()
+    return read_metrics(run_dir), group.members[0].learner.state_dict()
 
 
-@pytest.mark.parametrize("grouped", [False, True], ids=["one-run Trainer", "GroupTrainer"])
-def test_the_preview_leaves_training_unchanged(tmp_path, grouped):
-    rows_off, state_off = preview_run(tmp_path / "off", 0, grouped)
-    rows_on, state_on = preview_run(tmp_path / "on", 1, grouped)
+def test_the_preview_leaves_training_unchanged(tmp_path):
+    rows_off, state_off = preview_run(tmp_path / "off", 0)
+    rows_on, state_on = preview_run(tmp_path / "on", 1)
     assert [r["step"] for r in rows_on] == [200.0, 400.0] and rows_on[-1]["num_updates"] > 200
     assert all("cup/select/lin" in r for r in rows_on) and not any("cup/select/lin" in r for r in rows_off)
     assert 0.0 < rows_on[-1]["cup/select/lin"] < 1.0  # the preview did score (both candidates were chosen)

@@ -15,7 +15,6 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-OFF_POLICY = "cuprl.training.loop:Trainer"
 ON_POLICY = "cuprl.training.onpolicy:OnPolicyTrainer"
 GROUPED = "cuprl.training.group:GroupOfOne"
 """SAC and CUP: the stacked learner of cuprl.learners.grouped, whose group of one is a single run (`--seed N`)
@@ -36,7 +35,7 @@ class Method:
     """one line: how it uses the sources (the docs table)"""
     build: str
     """"module:function" of the learner factory, `function(cfg, obs_dim, act_dim, sources) -> learner`"""
-    trainer: str = OFF_POLICY
+    trainer: str = GROUPED
     """"module:Class" of the trainer that runs it"""
     stacked: str | None = None
     """"module:function" of its stacked learner, `function(cfg, seeds, obs_dim, act_dim, sources)`
@@ -69,7 +68,7 @@ class Method:
         return _resolve(self.stacked)(cfg, seeds, obs_dim, act_dim, sources)
 
     def trainer_class(self) -> type:
-        return _resolve(GROUPED if self.grouped else self.trainer)
+        return _resolve(self.trainer)
 
 
 _SAC_LRS = {"actor_opt": "sac.actor_lr", "critic_opt": "sac.critic_lr", "alpha_opt": "sac.alpha_lr"}
@@ -87,14 +86,17 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            cost_vs_sac=1.4, docs="docs/design.md"),
     Method("multipolar", "MULTIPOLAR", "Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020",
            "the actor's mean is a learned weighting of the source actions plus a residual",
-           "cuprl.learners.multipolar:build", config_section="multipolar", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.01),
+           "cuprl.learners.multipolar:build", stacked="cuprl.learners.multipolar:build_stacked",
+           config_section="multipolar", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.01),
     Method("ptf", "PTF", "Yang, Hao, Meng et al., IJCAI 2020",
            "an option network picks the source the actor imitates (decaying KL term)",
-           "cuprl.learners.ptf:build", config_section="ptf", cost_vs_sac=1.11,
+           "cuprl.learners.ptf:build", stacked="cuprl.learners.ptf:build_stacked",
+           config_section="ptf", cost_vs_sac=1.11,
            optimizer_lrs={**_SAC_LRS, "option_q_opt": "ptf.option_lr", "option_beta_opt": "ptf.termination_lr"}),
     Method("haar", "HAAR", "Li, Wang, Hsu, Bagnell, NeurIPS 2019",
            "a high level picks a source or the SAC low level every k steps; advantage-based auxiliary reward",
-           "cuprl.learners.haar:build", config_section="haar", cost_vs_sac=1.66,
+           "cuprl.learners.haar:build", stacked="cuprl.learners.haar:build_stacked",
+           config_section="haar", cost_vs_sac=1.66,
            optimizer_lrs={**_SAC_LRS, "high_opt": "haar.high_lr", "high_alpha_opt": "haar.high_alpha_lr"}),
     Method("mamba", "MAMBA", "Cheng, Kolobov, Agarwal, NeurIPS 2020",
            "on-policy (PPO): roll-ins by the learner, roll-outs by the sources, max-over-sources value baseline",
@@ -125,12 +127,11 @@ def methods_table() -> str:
     assert all("|" not in m.summary for m in METHODS.values()), "a summary with | breaks the table"
     lines = ["| `--algo` | method | paper | trainer | needs `--sources` | options | documented in |",
              "|---|---|---|---|---|---|---|"]
-    kinds = {ON_POLICY: "on-policy", OFF_POLICY: "off-policy, one run per process",
-             GROUPED: "off-policy, seeds stacked in one process"}
+    kinds = {ON_POLICY: "on-policy", GROUPED: "off-policy, seeds stacked in one process"}
     for m in METHODS.values():
         opts = f"`--{m.config_section}.*`" if m.config_section else ""
         lines.append(f"| `{m.name}` | {m.title}: {m.summary} | {m.reference} | "
-                     f"{kinds[GROUPED if m.grouped else m.trainer]} | {'yes' if m.uses_sources else 'no'} | "
+                     f"{kinds[m.trainer]} | {'yes' if m.uses_sources else 'no'} | "
                      f"{opts} | `{m.docs}` |")
     return "\n".join(lines)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +20,18 @@ from cuprl.envs.factory import make_env
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners import make_learner
-from cuprl.learners.cup import CUPLearner, candidate_scores
-from cuprl.learners.grouped import load_into_single
+from cuprl.learners.cup import candidate_scores
+from cuprl.learners.grouped import GroupCUP
 from cuprl.sources.base import SourcePolicy
 from cuprl.sources.specs import load_sources
 from cuprl.training.evaluate import EVAL_TAG
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_config
 
 
-def load_cup_learner(run_dir: Path, sources: list[SourcePolicy] | None = None) -> tuple[CUPLearner, dict]:
-    """The CUP learner of a run, restored from its latest checkpoint, and the run's config dict.
+def load_cup_learner(run_dir: Path, sources: list[SourcePolicy] | None = None) -> tuple[GroupCUP, dict]:
+    """The CUP learner of a run (a `GroupCUP` of one run, as `cuprl train --seed N` trained it), restored
+    from its latest checkpoint, and the run's config dict. Its tensors have the run axis first (R = 1):
+    `run_actor`, `run_critic_target` and `run_source_outputs` give the run's pieces without it.
 
     `sources`: the run's source objects, for a run trained with SourcePolicy objects rather than specs
     (its config.json names no specs to rebuild them from); None loads them from the saved specs."""
@@ -42,13 +45,30 @@ def load_cup_learner(run_dir: Path, sources: list[SourcePolicy] | None = None) -
     spec = saved["env_spec"]
     if sources is None:
         sources = load_sources(cfg.source_specs(), spec["observation_dim"], spec["action_dim"])
-    learner = make_learner(cfg, spec["observation_dim"], spec["action_dim"], sources)
-    state = load_checkpoint(ckpt)["learner"]
-    if state.get("layout") == "stacked-v1":  # SAC and CUP runs (cuprl.learners.grouped): one run's slice
-        load_into_single(learner, state)
-    else:
-        learner.load_state_dict(state)
-    return learner, saved  # type: ignore[return-value]
+    learner = make_learner(cfg, spec["observation_dim"], spec["action_dim"], sources)  # the group of one
+    assert isinstance(learner, GroupCUP)  # cup's stacked factory (cuprl.registry)
+    try:
+        learner.load_run_states([load_checkpoint(ckpt)["learner"]])
+    except ValueError as e:  # a checkpoint of the one-run layout (cuprl before the stacked learners)
+        raise CuprlError(f"{ckpt}: {e}") from None
+    return learner, saved
+
+
+def run_actor(learner: GroupCUP) -> torch.nn.Module:
+    """The run's policy as the plain actor it exports (obs (B, D) -> pre-tanh mean, log_std (B, A)): the
+    module the run's evaluation acts with, so the analysed episode is the one its evaluation plays."""
+    return learner.export_actor(0)
+
+
+def run_critic_target(learner: GroupCUP) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The run's target critics as `candidate_scores`' q_fn on inputs without the run axis:
+    (obs (*batch, D), action (*batch, A)) -> (heads, *batch)."""
+    return lambda obs, action: learner.critic_target(obs[None], action[None])[0]
+
+
+def run_source_outputs(learner: GroupCUP, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Every source at `obs` (B, D), as the run stored them with its transitions: (B, n, A) twice."""
+    return {k: v[0] for k, v in learner.source_outputs(obs[None]).items()}
 
 
 EA_TAG = 5  # derive_seed tag of the scoring samples' generator
@@ -66,6 +86,7 @@ def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 
     `load_cup_learner`.
     """
     learner, saved = load_cup_learner(Path(run_dir), sources)
+    actor, q_fn, alpha = run_actor(learner), run_critic_target(learner), learner.alpha[0, 0]
     cfg = saved["config"]
     seed = cfg["seed"] if seed is None else seed
     env = make_env(cfg["task"], derive_seed(seed, EVAL_TAG, 0), fixed_goals=cfg.get("fixed_goals", False))
@@ -77,7 +98,7 @@ def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 
         for _ in range(10_000):
             o = np.asarray(obs, dtype=np.float32)
             states.append(o)
-            mean, log_std = learner.actor(torch.as_tensor(o[None]))
+            mean, log_std = actor(torch.as_tensor(o[None]))
             target_dists.append((mean, log_std))  # kept for the scoring: the actor runs once per state
             obs, r, term, trunc, info = env.step(torch.tanh(mean)[0].numpy())
             success = max(success, float(info.get("success", 0.0)))
@@ -92,11 +113,11 @@ def ea_along_episode(run_dir: Path, seed: int | None = None, num_samples: int = 
     scores = []
     for i in range(0, len(states), SCORE_CHUNK):
         o = all_obs[i : i + SCORE_CHUNK]
-        src = learner.source_outputs(o)
+        src = run_source_outputs(learner, o)
         mean, log_std = all_mean[i : i + SCORE_CHUNK], all_log_std[i : i + SCORE_CHUNK]
         means = torch.cat([src["source_mean"], mean[:, None]], 1)
         log_stds = torch.cat([src["source_log_std"], log_std[:, None]], 1)
-        scores.append(candidate_scores(learner.critic_target, o, means, log_stds, learner.alpha, num_samples,
+        scores.append(candidate_scores(q_fn, o, means, log_stds, alpha, num_samples,
                                        learner.cup.critic_reduce, learner.cup.score_log_prob, gen))
     score = torch.cat(scores).numpy()
     names = learner.candidate_names[:-1]

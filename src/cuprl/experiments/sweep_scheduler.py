@@ -228,7 +228,7 @@ def machine_costs(cfg: Any, max_size: int) -> dict[str, Any] | None:
     (group size -> seconds per run-update, `cuprl.training.group.best_group_size`'s timing; for CUP with its KL
     term on) and for CUP "sac_update_s" (its update before the KL start). Measured once per machine and cached
     (cuprl.precision.cached_measurement); None where cfg's task cannot be made here."""
-    from cuprl.training.group import GROUPED_ALGOS
+    from cuprl.registry import method
 
     try:
         spec = _spec_of(cfg.task)
@@ -236,7 +236,7 @@ def machine_costs(cfg: Any, max_size: int) -> dict[str, Any] | None:
         return None
     sizes = [s for s in _probe_sizes() if s <= max(1, max_size)]
     out: dict[str, Any] = {"env_step_s": env_step_seconds(cfg), "episode_steps": spec.max_episode_steps or 500}
-    if cfg.algo in GROUPED_ALGOS:
+    if method(cfg.algo).grouped:
         out["update_s"] = _group_timing(cfg, spec, sizes[-1])
         if cfg.algo == "cup":
             sac = dataclasses.replace(cfg, algo="sac", sources=())
@@ -384,7 +384,7 @@ def plan_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
     import itertools
 
     from cuprl.config import to_dict
-    from cuprl.training.group import GROUPED_ALGOS
+    from cuprl.registry import method
     from cuprl.training.rundir import latest_checkpoint
 
     todo = list(todo)
@@ -396,7 +396,7 @@ def plan_jobs(specs: dict[str, RunSpec], todo: Iterable[str], workers: int,
         cfg = specs[key].config
         ckpt = latest_checkpoint(specs[key].run_dir) if specs[key].run_dir.is_dir() else None
         done[key] = int(ckpt.stem.split("_")[1]) if ckpt is not None else 0
-        if cfg.algo not in GROUPED_ALGOS:
+        if not method(cfg.algo).grouped:
             sets[key] = [key]
             continue
         shared = json.dumps(to_dict(dataclasses.replace(cfg, seed=0, run_dir=None)), sort_keys=True)
@@ -462,14 +462,14 @@ def count_packing(specs: dict[str, RunSpec], todo: Iterable[str], workers: int, 
     """The packing by count that came before `plan_jobs` (kept to compare against): each set of seeds cut
     into jobs of at most ceil(runs / workers) and `size_limit`, in the order of their first run."""
     from cuprl.config import to_dict
-    from cuprl.training.group import GROUPED_ALGOS
+    from cuprl.registry import method
 
     todo = list(todo)
     chunk = max(1, math.ceil(len(todo) / max(1, workers)))
     sets: dict[str, list[str]] = {}
     for key in todo:
         cfg = specs[key].config
-        if cfg.algo not in GROUPED_ALGOS:
+        if not method(cfg.algo).grouped:
             sets[key] = [key]
             continue
         shared = json.dumps(to_dict(dataclasses.replace(cfg, seed=0, run_dir=None)), sort_keys=True)

@@ -44,12 +44,26 @@ PROBE_UPDATES = 20
 TEST_PROBE_ENV = "CUPRL_TEST_COMPILE_PROBE"
 """a test hook: "EAGER_S,COMPILED_S,COMPILE_S" replaces the timing (no real compilation)"""
 STEPS = ("critic_step", "actor_step", "target_step")
+COMPILED_ALGOS = ("sac", "cup")
+"""the methods whose compiled update was checked (learning equivalence, speed: benchmarks/compile_speed.py);
+the baselines' extra steps (option networks, the high level) were never compiled, so they run eager"""
 
 
 def compile_learner(learner: GroupSAC) -> None:
     """Wrap the learner's update steps in torch.compile (instance attributes: nothing saved changes)."""
     for name in STEPS:
         setattr(learner, name, torch.compile(getattr(learner, name), dynamic=False))
+
+
+def eager_record(cfg: TrainConfig) -> dict[str, Any]:
+    """config.json's compile record of a method whose update is never compiled; `--compile on` is refused."""
+    if cfg.compile == "on":
+        from cuprl.errors import CuprlError
+
+        raise CuprlError(f"--compile on is for {' and '.join(COMPILED_ALGOS)} (the only updates checked "
+                         f"compiled); --algo {cfg.algo} runs eager (--compile off or auto)")
+    return {"value": "off", "how": f"{cfg.algo}'s update is not compiled (only {' and '.join(COMPILED_ALGOS)}'s "
+                                   "were checked)"}
 
 
 def run_updates(cfg: TrainConfig) -> int:
@@ -100,6 +114,8 @@ def resolve_compile(cfg: TrainConfig, obs_dim: int, act_dim: int, runs: int = 1,
         if value == "auto" or value == before:
             on = before == "on"
             return on, {"value": "on" if on else "off", "how": "kept from the saved run"}
+    if cfg.algo not in COMPILED_ALGOS:
+        return False, eager_record(cfg)
     if value in ("on", "off"):
         return value == "on", {"value": value, "how": "given"}
     updates = run_updates(cfg)

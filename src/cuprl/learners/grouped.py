@@ -45,7 +45,10 @@ def random_batch(learner: GroupSAC, batch: int, generator: torch.Generator) -> d
     too), nothing terminated: what timing probes feed an update (the values do not matter, the shapes do)."""
     shapes = {"obs": (learner.obs_dim,), "action": (learner.act_dim,), "reward": (), "next_obs": (learner.obs_dim,),
               "terminated": (), **learner.extra_fields()}
-    b = {k: torch.randn(learner.runs, batch, *s, generator=generator).to(learner.device) for k, s in shapes.items()}
+    index = learner.index_fields()
+    b = {k: (torch.randint(index[k], (learner.runs, batch, *s), generator=generator).float() if k in index
+             else torch.randn(learner.runs, batch, *s, generator=generator)).to(learner.device)
+         for k, s in shapes.items()}
     b["terminated"].zero_()
     return b
 
@@ -94,6 +97,11 @@ class GroupSAC:
         return bool(self.sources)
 
     def extra_fields(self) -> dict[str, tuple[int, ...]]:
+        return {}
+
+    def index_fields(self) -> dict[str, int]:
+        """Extra fields that hold an index (stored as floats), name -> the number of values it takes (PTF's and
+        HAAR's active option): a probe's random batch (`random_batch`) draws them in range. SAC: none."""
         return {}
 
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -39,9 +39,9 @@ from cuprl.config import TrainConfig, to_dict
 from cuprl.envs.factory import EnvSpec
 from cuprl.errors import CuprlError
 from cuprl.learners.grouped import GroupSAC, build_group, random_batch
-from cuprl.registry import METHODS
+from cuprl.registry import METHODS, method
 from cuprl.sources.base import SourcePolicy, limit_source_means
-from cuprl.training.loop import Trainer
+from cuprl.training.run import GroupRun
 from cuprl.training.rundir import (
     KEEP_CHECKPOINTS,
     RESUMABLE_CHANGES,
@@ -55,15 +55,14 @@ from cuprl.training.rundir import (
 from cuprl.training.skeleton import check_state_finite, validate_config
 
 ProgressCallbacks = Callable[[int, dict[str, float]], None] | list | None
-GROUPED_ALGOS = tuple(m.name for m in METHODS.values() if m.grouped)
-"""methods with a stacked learner (cuprl.registry's `stacked`); the others train one run per process"""
 MAX_GROUP_SEEDS = 64
 """the most seeds one process trains (`--seeds`): each run holds its env copies, replay buffer and open
 files, and the measured speed-up of stacking ends well below this (`best_group_size` probes up to 12)"""
 
 
 class RunView:
-    """Run `run` of a group's stacked learner, seen as the one-run learner a `Trainer` drives."""
+    """Run `run` of a group's stacked learner, seen as the one-run learner its `GroupRun` asks for (export,
+    evaluation, checkpoints, finiteness checks); the group steps and updates every run at once."""
 
     def __init__(self, group: GroupTrainer, run: int):
         self._group, self._run = group, run
@@ -105,40 +104,6 @@ class RunView:
         raise RuntimeError("a grouped run is updated by its GroupTrainer, with every run of the group")
 
 
-class _Member(Trainer):
-    """One run of a group: a Trainer whose learner is its view of the group's stacked learner. It writes
-    its run directory only when the group commits it (`defer_writes`), and restores the checkpoint the
-    group's resume plan chose."""
-
-    defer_writes = True
-
-    def __init__(self, cfg: TrainConfig, sources: list[SourcePolicy] | None, group: GroupTrainer, run: int):
-        self._group, self._run = group, run
-        super().__init__(cfg, sources)
-
-    def make_learner(self, spec: EnvSpec) -> RunView:
-        return self._group.view(self._run, self, spec)
-
-    def resume_checkpoint(self) -> tuple[Path, dict] | None:
-        plan = self._group.plan
-        return plan.states.get(self._run) if plan is not None else None
-
-    def global_rng_state(self) -> torch.Tensor:
-        """The stacked path draws nothing from the global generator (every run has its own streams), so each
-        run saves the state its own seed gave it, as the run trained alone saves: the group's shared global
-        state was last seeded by the group's last run."""
-        return torch.Generator().manual_seed(self.cfg.seed).get_state()
-
-    def resolve_compile(self, spec: EnvSpec) -> tuple[TrainConfig, dict[str, Any]]:
-        """`compile` for the stacked learner of this group's size, timed once per machine
-        (cuprl.learners.compiled); every run of the group reads the same timing, so they agree."""
-        from cuprl.learners.compiled import resolve_compile
-
-        on, record = resolve_compile(self.cfg, spec.observation_dim, spec.action_dim, len(self._group._seeds),
-                                     self.sources, self._saved_config)
-        return dataclasses.replace(self.cfg, compile="on" if on else "off"), record
-
-
 def _flag(field: str) -> str:
     return "--" + field.replace("_", "-")
 
@@ -174,8 +139,9 @@ def check_group(cfgs: list[TrainConfig]) -> None:
     dirs = [str(c.run_dir) for c in cfgs]
     if len(set(dirs)) != len(dirs):
         raise CuprlError("every run of a group needs its own --run-dir")
-    if cfgs[0].algo not in GROUPED_ALGOS:
-        raise CuprlError(f"--seeds trains {', '.join(GROUPED_ALGOS)} in one process; --algo {cfgs[0].algo} "
+    if not method(cfgs[0].algo).grouped:
+        grouped = ", ".join(m.name for m in METHODS.values() if m.grouped)
+        raise CuprlError(f"--seeds trains {grouped} in one process; --algo {cfgs[0].algo} "
                          "trains one seed per process (--seed N)")
 
 
@@ -303,7 +269,7 @@ class GroupTrainer:
         self.learner: GroupSAC | None = None
         self.pending_states: dict[int, dict[str, Any]] = {}
         self._sources = sources
-        self.members: list[_Member] = []
+        self.members: list[GroupRun] = []
         self._seeds = [c.seed for c in cfgs]
         dirs = [Path(c.run_dir) if c.run_dir else default_run_dir(c) for c in cfgs]
         # every check first, in every run directory, then the resume step: nothing is written before the
@@ -316,7 +282,7 @@ class GroupTrainer:
         for run, cfg in enumerate(cfgs):
             with self._naming(run):
                 # the configs share their source specs: the first run loads them, the others reuse its objects
-                self.members.append(_Member(cfg, sources if run == 0 else self.members[0].sources, self, run))
+                self.members.append(GroupRun(cfg, sources if run == 0 else self.members[0].sources, self, run))
         if self.pending_states:
             if len(self.pending_states) != len(self.members):  # the plan restores every run or none
                 raise RuntimeError("a group restores every run or none")
@@ -342,7 +308,7 @@ class GroupTrainer:
         except CuprlError as e:
             raise CuprlError(f"seed {self._seeds[run]}: {e}" if len(self._seeds) > 1 else str(e)) from None
 
-    def view(self, run: int, member: _Member, spec: EnvSpec) -> RunView:
+    def view(self, run: int, member: GroupRun, spec: EnvSpec) -> RunView:
         """Run `run`'s learner; the first call builds the stacked learner of every run (same spec and
         sources for all: the configs differ only in seed)."""
         if self.learner is None:
@@ -404,7 +370,7 @@ class GroupTrainer:
     def check_accumulated(self) -> None:
         self._each(lambda m: m.check_accumulated())
 
-    def _each(self, fn: Callable[[_Member], Any]) -> list[Any]:
+    def _each(self, fn: Callable[[GroupRun], Any]) -> list[Any]:
         """`fn` of every run, in order; a CuprlError names the run's seed, and a non-finite stop names every
         run whose losses or networks are non-finite by then (a shared setting breaks them all)."""
         out = []
@@ -584,7 +550,7 @@ def best_group_size(cfg: TrainConfig, obs_dim: int, act_dim: int, max_size: int 
     benchmarks/results/group_speed/) a larger group is no faster per run, and one run per process is kept."""
     from cuprl.precision import resolve_precision
 
-    if cfg.algo not in GROUPED_ALGOS:
+    if not method(cfg.algo).grouped:
         return 1, {}
     resolved, _ = resolve_precision(cfg, obs_dim, act_dim)
     with torch.random.fork_rng(devices=[]):

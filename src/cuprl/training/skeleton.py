@@ -255,13 +255,11 @@ class RunSkeleton:
         return self.cfg.num_envs
 
     def resolve_compile(self, spec: EnvSpec) -> tuple[TrainConfig, dict[str, Any]]:
-        """The run's config with `compile` resolved, and config.json's record of how. Only the stacked
-        learners (GroupTrainer: SAC and CUP) compile; the one-run learners of the other methods run eager."""
-        if self.cfg.compile == "on":
-            raise CuprlError(f"--compile on needs a stacked learner (sac or cup); {self.cfg.algo} runs eager "
-                             "(--compile off or auto)")
-        return (dataclasses.replace(self.cfg, compile="off"),
-                {"value": "off", "how": f"{self.cfg.algo} trains on a one-run learner, which runs eager"})
+        """The run's config with `compile` resolved, and config.json's record of how. Only SAC's and CUP's
+        stacked updates compile (cuprl.learners.compiled); every other method runs eager."""
+        from cuprl.learners.compiled import eager_record
+
+        return dataclasses.replace(self.cfg, compile="off"), eager_record(self.cfg)
 
     def make_learner(self, spec: EnvSpec) -> Any:
         raise NotImplementedError
