@@ -13,12 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from functools import partial
 from pathlib import Path
 
 import torch
 
-from cuprl.analysis.expected_advantage import load_cup_learner
+from cuprl.analysis.expected_advantage import load_cup_learner, run_actor
 from cuprl.learners.cup import candidate_scores, select_guidance
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint
 
@@ -32,15 +31,18 @@ def compare(run_dir: Path, states: int, repeats: int) -> dict:
     idx = torch.randint(0, int(buffer["size"]), (states,), generator=gen)
     obs = buffer["rows"]["obs"][idx].float()
     src = {k: buffer["rows"][k][idx].float() for k in ("source_mean", "source_log_std")}
-    mean_t, log_std_t = learner.actor(obs)
+    mean_t, log_std_t = run_actor(learner)(obs)
+    alpha = learner.alpha[0, 0]
     means = torch.cat([src["source_mean"], mean_t[:, None]], 1)
     log_stds = torch.cat([src["source_log_std"], log_std_t[:, None]], 1)
     cup = learner.cup
 
     def score(dtype: torch.dtype, seed: int) -> torch.Tensor:
         g = torch.Generator().manual_seed(seed)
-        q_fn = partial(learner.critic_target.evaluate, dtype=dtype)
-        return candidate_scores(q_fn, obs, means, log_stds, learner.alpha, cup.num_samples, cup.critic_reduce,
+        def q_fn(o: torch.Tensor, a: torch.Tensor) -> torch.Tensor:  # the run's target critics, no run axis
+            return learner.critic_target.evaluate(o[None], a[None], dtype=dtype)[0]
+
+        return candidate_scores(q_fn, obs, means, log_stds, alpha, cup.num_samples, cup.critic_reduce,
                                 cup.score_log_prob, g)
 
     same_bf16, same_resample, ea_err_bf16, ea_err_resample, source_share = [], [], [], [], []
@@ -60,7 +62,7 @@ def compare(run_dir: Path, states: int, repeats: int) -> dict:
     mean = lambda v: sum(v) / len(v)  # noqa: E731
     return {
         "run": str(run_dir), "step": int(ckpt.stem.split("_")[-1]), "states": states, "repeats": repeats,
-        "score_log_prob": cup.score_log_prob, "alpha": float(learner.alpha),
+        "score_log_prob": cup.score_log_prob, "alpha": float(alpha),
         "argmax_agreement_bf16_vs_fp32": mean(same_bf16), "argmax_agreement_fp32_resampled": mean(same_resample),
         "ea_mean_fp32": float(select_guidance(score(torch.float32, 0))[1].mean()),
         "ea_abs_diff_bf16": mean(ea_err_bf16), "ea_abs_diff_resampled": mean(ea_err_resample),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from cuprl.analysis.expected_advantage import load_cup_learner
+from cuprl.analysis.expected_advantage import load_cup_learner, run_actor, run_critic_target, run_source_outputs
 from cuprl.learners.cup import candidate_scores, select_guidance
 from cuprl.sources.base import limit_source_means
 from cuprl.training.rundir import latest_checkpoint, load_checkpoint
@@ -37,22 +37,23 @@ def study(run_dir: Path, alphas: list[float], limits: list[float | None], states
     gen = torch.Generator().manual_seed(seed)
     idx = torch.randint(0, int(buffer["size"]), (states,), generator=gen)
     obs = buffer["rows"]["obs"][idx].float()
-    mean_t, log_std_t = learner.actor(obs)
-    run_alpha = float(learner.alpha)
+    mean_t, log_std_t = run_actor(learner)(obs)
+    run_alpha = float(learner.alpha[0, 0])
+    q_fn = run_critic_target(learner)
     rows = []
     raw_sources = [getattr(s, "source", s) for s in learner.sources]
     for limit in limits:
         learner.sources = limit_source_means(raw_sources, limit)
-        src = learner.source_outputs(obs)
+        src = run_source_outputs(learner, obs)
         means = torch.cat([src["source_mean"], mean_t[:, None]], 1)
         log_stds = torch.cat([src["source_log_std"], log_std_t[:, None]], 1)
         for log_prob, alpha in [(lp, a) for lp in log_probs for a in [run_alpha] + alphas]:
             torch.manual_seed(seed)
             a = torch.tensor(alpha)
-            scores = candidate_scores(learner.critic_target, obs, means, log_stds, a, learner.cup.num_samples,
+            scores = candidate_scores(q_fn, obs, means, log_stds, a, learner.cup.num_samples,
                                       learner.cup.critic_reduce, log_prob)
             torch.manual_seed(seed)  # the same action samples: the difference is -alpha * log pi
-            q_part = candidate_scores(learner.critic_target, obs, means, log_stds, torch.tensor(0.0),
+            q_part = candidate_scores(q_fn, obs, means, log_stds, torch.tensor(0.0),
                                       learner.cup.num_samples, learner.cup.critic_reduce, log_prob)
             index, ea = select_guidance(scores)
             frac = torch.nn.functional.one_hot(index, means.shape[1]).float().mean(0)

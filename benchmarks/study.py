@@ -47,7 +47,10 @@ SOURCE_SUCCESS = 0.9
 SOURCE_EVAL_EPISODES = 50
 SOURCE_EVAL_SEED = 10_000
 PART2_TASKS = ("hammer-v3", "push-wall-v3")
+PART3_METHODS = ("multipolar", "ptf", "haar", "mamba")
+PART4_TASKS = ("peg-insert-side-v3", "pick-place-wall-v3", "push-back-v3", "shelf-place-v3")
 SEEDS_MAIN = 6
+SEEDS_BASELINES = 3
 
 _stop = threading.Event()
 _children: set[subprocess.Popen] = set()
@@ -227,13 +230,16 @@ def experiment_cmd(name: str, tasks: tuple[str, ...], methods: str, seeds: int, 
 
 
 def sweep_runs(name: str) -> list:
-    """The runs of one of the study's CUP sweeps, `partN-cup-TASK`: the experiment's grid with the part-0
-    source set and every network and the scoring pass in fp32."""
+    """The runs of one of the study's sweeps that reuse sources, `partN-ALGO-TASK` (CUP in parts 2 and 4, the
+    baselines in part 3): the experiment's grid with the part-0 source set and every network (and CUP's
+    scoring pass) in fp32. The baselines train on the one learner path (issue #31: seeds packed in one
+    process like SAC's and CUP's)."""
     import dataclasses
 
     from cuprl.experiments.grid import expand
 
-    part, _, task = name.split("-", 2)
+    part, algo, task = name.split("-", 2)
+    seeds = SEEDS_BASELINES if part == "part3" else SEEDS_MAIN
     decision = source_decision()
     if decision is None:
         raise SystemExit(f"{name}: part 0 (the source set) is not decided yet")
@@ -242,8 +248,8 @@ def sweep_runs(name: str) -> list:
     def fp32_scoring(cfg):
         return dataclasses.replace(cfg, cup=dataclasses.replace(cfg.cup, score_precision=PRECISION))
 
-    return expand("main", out=STUDY / part / "cup", steps=BUDGET, seeds=SEEDS_MAIN, precision=PRECISION, tasks=[task],
-                  methods=["cup"], eval_every=EVAL_EVERY,
+    return expand("main", out=STUDY / part / algo, steps=BUDGET, seeds=seeds, precision=PRECISION, tasks=[task],
+                  methods=[algo], eval_every=EVAL_EVERY,
                   source_map=lambda spec: spec.replace("zoo:", f"{kind}:", 1), configure=fp32_scoring)
 
 
@@ -276,11 +282,20 @@ def jobs() -> list[Job]:
         cmd = experiment_cmd("main", (task,), "sac", SEEDS_MAIN, "part2/sac")
         out.append(Job(f"part2/{task}/sac", 2, (lambda cmd=cmd: run(cmd)),
                        (lambda task=task: part_finished("part2", task, "sac", SEEDS_MAIN))))
-    for task in PART2_TASKS:  # once part 0 has decided the source set
-        cmd = [sys.executable, "benchmarks/study.py", "--sweep", f"part2-cup-{task}"]
-        out.append(Job(f"part2/{task}/cup", 2, (lambda cmd=cmd: run(cmd)),
-                       (lambda task=task: part_finished("part2", task, "cup", SEEDS_MAIN)),
-                       ready=lambda: source_decision() is not None))
+    decided = lambda: source_decision() is not None  # noqa: E731  (the jobs that need the source set)
+
+    def with_sources(part: str, algo: str, task: str, seeds: int) -> Job:
+        cmd = [sys.executable, "benchmarks/study.py", "--sweep", f"{part}-{algo}-{task}"]
+        return Job(f"{part}/{task}/{algo}", int(part[-1]), (lambda cmd=cmd: run(cmd)),
+                   (lambda: part_finished(part, task, algo, seeds)), ready=decided)
+
+    out += [with_sources("part2", "cup", task, SEEDS_MAIN) for task in PART2_TASKS]
+    out += [with_sources("part3", algo, task, SEEDS_BASELINES) for algo in PART3_METHODS for task in PART2_TASKS]
+    for task in PART4_TASKS:  # SAC needs no source set: it runs while part 0 is still deciding
+        cmd = experiment_cmd("main", (task,), "sac", SEEDS_MAIN, "part4/sac")
+        out.append(Job(f"part4/{task}/sac", 4, (lambda cmd=cmd: run(cmd)),
+                       (lambda task=task: part_finished("part4", task, "sac", SEEDS_MAIN))))
+    out += [with_sources("part4", "cup", task, SEEDS_MAIN) for task in PART4_TASKS]
     return out
 
 

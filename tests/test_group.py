@@ -2,8 +2,8 @@
 
 - A run trained in a group equals the same seed trained alone (the group of one), bit for bit.
 - Resuming works across group sizes: a group's run directory resumed alone, and back.
-- The stacked update is SAC's (and CUP's) update: against the one-run learners on copied weights and the
-  same noise (an independent implementation of the same equations).
+- The stacked update's own independent checks are tests/test_stacked_learner.py (before the one-run learners
+  were deleted it also equalled their update: benchmarks/results/one_path/learner_equality.log).
 - A non-finite loss in one run stops the group naming the seed.
 """
 
@@ -17,10 +17,7 @@ import torch
 from cuprl.cli.train_cmd import split_seeds
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
 from cuprl.errors import CuprlError
-from cuprl.learners.cup import CUPLearner
-from cuprl.learners.grouped import GroupCUP, GroupSAC, load_into_single
-from cuprl.learners.sac import SACLearner
-from cuprl.sources.base import RandomSource
+from cuprl.learners.grouped import GroupSAC
 from cuprl.training.group import GroupTrainer, check_group, group_configs, train_group
 from cuprl.training.loop import train
 from cuprl.training.rundir import reproducible_metrics
@@ -123,21 +120,6 @@ def test_a_non_finite_loss_names_the_seed_and_keeps_every_checkpoint(tmp_path):
         assert sorted(p.name for p in (tmp_path / f"s{s}" / "checkpoints").glob("step_*.pt"))
 
 
-def _copy_into_stacked(single: SACLearner, group: GroupSAC) -> None:
-    """The one-run learner's weights into run 0 of the stacked one (nn.Linear stores weight transposed)."""
-    linears = [m for m in single.actor.net if isinstance(m, torch.nn.Linear)]
-    with torch.no_grad():
-        for lin, layer in zip(linears, group.actor.layers, strict=True):
-            layer.weight[0].copy_(lin.weight.T)
-            layer.bias[0, 0].copy_(lin.bias)
-        for name in ("critic", "critic_target"):
-            ens = [m for m in getattr(single, name).net if hasattr(m, "weight")]
-            for e, layer in zip(ens, getattr(group, name).layers, strict=True):
-                layer.weight[0].copy_(e.weight)
-                layer.bias[0].copy_(e.bias)
-        group.log_alpha[0].copy_(single.log_alpha)
-
-
 def _batch(obs_dim: int, act_dim: int, extra: dict | None = None, terminated_every: int = 3) -> dict:
     g = torch.Generator().manual_seed(7)
     b = 32
@@ -145,37 +127,6 @@ def _batch(obs_dim: int, act_dim: int, extra: dict | None = None, terminated_eve
              "reward": torch.randn(b, generator=g), "next_obs": torch.randn(b, obs_dim, generator=g),
              "terminated": (torch.arange(b) % terminated_every == 0).float()}
     return {**batch, **(extra or {})}
-
-
-@pytest.mark.parametrize("algo", ["sac", "cup"])
-def test_the_stacked_update_is_the_one_run_update(algo):
-    """One update of run 0 of a stacked learner vs `SACLearner.update` / `CUPLearner.update` on the same
-    weights, batch and noise: the same losses and the same parameters after it (float tolerance: bmm and
-    addmm sum in different orders)."""
-    sac = SACConfig(hidden=(16, 16), batch_size=32, precision="fp32")
-    cup = CUPConfig(kl_start=0, score_precision="fp32", beta2=1.0)
-    sources = [RandomSource(5, 2, seed=1, hidden=(8,)), RandomSource(5, 2, seed=2, hidden=(8,))]
-    if algo == "sac":
-        single, group = SACLearner(5, 2, sac), GroupSAC([0], 5, 2, sac)
-        batch = _batch(5, 2)
-    else:
-        single, group = CUPLearner(5, 2, sac, cup, sources), GroupCUP([0], 5, 2, sac, cup, sources)
-        batch = _batch(5, 2)
-        batch.update(single.source_outputs(batch["obs"]))
-    _copy_into_stacked(single, group)
-    for _ in range(3):  # three updates: the optimiser moments and the target critics are wired too
-        torch.manual_seed(11)
-        group.generators[0].set_state(torch.get_rng_state())  # the stacked run draws the noise SAC draws
-        expected = single.update(batch)
-        got = group.update({k: v.unsqueeze(0) for k, v in batch.items()})
-        for k, v in expected.items():
-            assert torch.allclose(got[k][0], v, rtol=1e-5, atol=1e-6), k
-    converted = SACLearner(5, 2, sac) if algo == "sac" else CUPLearner(5, 2, sac, cup, sources)
-    load_into_single(converted, group.run_state(0))
-    for name in ("actor", "critic", "critic_target"):
-        for a, b in zip(getattr(single, name).parameters(), getattr(converted, name).parameters(), strict=True):
-            assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), name
-    assert torch.allclose(single.log_alpha, converted.log_alpha)
 
 
 def test_runs_do_not_leak_into_each_other():

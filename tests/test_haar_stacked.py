@@ -1,10 +1,9 @@
 """HAAR on the stacked path (cuprl.learners.haar.GroupHAAR, trained by cuprl.training.group).
 
-1. Against the one-run `HAARLearner` (the reference while it exists): copied weights, the same noise and the
-   same batch give the same logged values and parameters after 1 and 10 updates, for run 0 of a group of one
-   and run 1 of a group of three (the other runs on other batches); collection (options, windows, executed
-   actions) likewise.
-2. Without the one-run learner: HAAR's own terms (auxiliary reward, weighted low-level critic loss, high-level
+1. Collection: run 1 of a group of three acts, stores and keeps its windows exactly as the same seed alone.
+   (Before the one-run `HAARLearner` was deleted, the stacked update and collection equalled its own on copied
+   weights and the same noise: benchmarks/results/one_path/learner_equality.log.)
+2. Independent checks: HAAR's own terms (auxiliary reward, weighted low-level critic loss, high-level
    Q loss and temperature loss, their gradients, the high target's Polyak step) recomputed in float64 with
    plain torch ops, with both target networks pushed away from the online ones first; gradient isolation
    between runs and between the two levels.
@@ -23,7 +22,7 @@ import torch
 from test_group import _checkpoint_without_clock
 
 from cuprl.config import HAARConfig, SACConfig, TrainConfig
-from cuprl.learners.haar import GroupHAAR, HAARLearner
+from cuprl.learners.haar import GroupHAAR
 from cuprl.policies.export import load_policy
 from cuprl.sources.base import RandomSource
 from cuprl.training.group import group_configs, train_group
@@ -63,83 +62,20 @@ def _stacked(batches: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([b[k] for b in batches]) for k in batches[0]}
 
 
-def _pairs(single: HAARLearner, group: GroupHAAR, run: int):
-    """(name, one-run tensor, run `run`'s stacked slice in the one-run layout) for every network parameter."""
-    out = []
-    linears = [m for m in single.actor.net if isinstance(m, torch.nn.Linear)]
-    for i, (lin, layer) in enumerate(zip(linears, group.actor.layers, strict=True)):
-        out += [(f"actor.{i}.w", lin.weight, layer.weight[run].T), (f"actor.{i}.b", lin.bias, layer.bias[run, 0])]
-    for name in ("critic", "critic_target"):
-        ens = [m for m in getattr(single, name).net if hasattr(m, "weight")]
-        for i, (e, layer) in enumerate(zip(ens, getattr(group, name).layers, strict=True)):
-            out += [(f"{name}.{i}.w", e.weight, layer.weight[run]), (f"{name}.{i}.b", e.bias, layer.bias[run])]
-    for name in ("high_q", "high_q_target"):
-        for h, head in enumerate(getattr(single, name).heads):
-            lins = [m for m in head if isinstance(m, torch.nn.Linear)]
-            for i, (lin, layer) in enumerate(zip(lins, getattr(group, name).layers, strict=True)):
-                out += [(f"{name}.{h}.{i}.w", lin.weight, layer.weight[run, h].T),
-                        (f"{name}.{h}.{i}.b", lin.bias, layer.bias[run, h, 0])]
-    out += [("log_alpha", single.log_alpha, group.log_alpha[run, 0]),
-            ("high_log_alpha", single.high_log_alpha, group.high_log_alpha[run, 0])]
-    return out
-
-
-def _copy_into(single: HAARLearner, group: GroupHAAR, run: int) -> None:
-    with torch.no_grad():
-        for _, src, dst in _pairs(single, group, run):
-            dst.copy_(src)
-
-
-# ===== 1. the one-run learner as the reference ===============================================================
-@pytest.mark.parametrize(("case", "seeds", "run"), [("own", [0], 0), ("own", [4, 5, 6], 1), ("all", [4, 5, 6], 1)])
-def test_the_stacked_update_is_the_one_run_update(case, seeds, run):
-    """Run `run` of a GroupHAAR vs `HAARLearner.update` on copied weights, the same batch and the same noise
-    (run r's generator set to the global state the one-run learner draws from): the same logged values after
-    each of 10 updates and the same parameters after 1 and after 10 (float tolerance: bmm and addmm sum in
-    other orders). Whole runs cannot be compared bit for bit with the old path: the stacked learner
-    initialises its networks from per-run generators (tags 9 and 13) and draws every policy and source
-    sample from the run's own noise stream, where the one-run learner takes all of these from the global
-    generator, so the same seed starts from other weights and sees other noise."""
-    haar, sources = CASES[case], _sources()
-    single = HAARLearner(OBS, ACT, SAC, haar, sources, seed=seeds[run])
-    group = GroupHAAR(seeds, OBS, ACT, SAC, haar, sources)
-    with torch.no_grad():  # the other runs' networks must not matter: make them unlike run `run`'s
-        for p in group.high_q.parameters():
-            p.add_(torch.randn(p.shape) * 0.1)
-    _copy_into(single, group, run)
-    batches = [_batch(100 + r, sources) for r in range(len(seeds))]
-    for u in range(10):
-        torch.manual_seed(20 + u)
-        group.generators[run].set_state(torch.get_rng_state())
-        expected = single.update(batches[run])
-        got = group.update(_stacked(batches))
-        assert set(got) == set(expected)
-        for k, v in expected.items():
-            assert got[k].shape == (len(seeds),), k
-            torch.testing.assert_close(got[k][run], v, rtol=1e-5, atol=1e-6, msg=f"update {u + 1}: {k}")
-        if u in (0, 9):
-            for name, a, b in _pairs(single, group, run):
-                torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=f"update {u + 1}: {name}")
-    assert group.num_updates == single.num_updates == 10
-
-
-def test_collection_is_the_one_run_collection():
-    """Run 1 of three vs `HAARLearner` over 12 env steps: the same stored fields (option, window end, window
-    start) and executed actions, with the source samples drawn from run 1's noise stream where the one-run
-    learner draws them from the global generator. Run 0's episodes end at other steps than run 1's, so a run
-    that drew options whenever another run's window ended would leave the reference here."""
+def test_a_run_collects_as_the_seed_alone():
+    """Run 1 of three against the same seed alone (a group of one: the same init by design) over 12 env steps:
+    the same executed actions, stored fields (option, window end, window start), windows and option generator,
+    bit for bit. Run 0's episodes end at other steps than run 1's, so a run that drew options whenever another
+    run's window ended, or drew its source samples from a shared generator, would leave the seed alone. The
+    warm-up steps are stored as the low level's (docs/baselines.md, HAAR deviation 5)."""
     haar, sources = HAARConfig(option_every=3), _sources()
-    single = HAARLearner(OBS, ACT, SAC, haar, sources, seed=5)
-    group = GroupHAAR([4, 5, 6], OBS, ACT, SAC, haar, sources)
+    group, alone = GroupHAAR([4, 5, 6], OBS, ACT, SAC, haar, sources), GroupHAAR([5], OBS, ACT, SAC, haar, sources)
     with torch.no_grad():  # both levels' options in play: the sources and the low level are near-equally likely
-        for head in single.high_q.heads:
-            head[-1].weight.mul_(0.1)
-            head[-1].bias.mul_(0.1)
-    _copy_into(single, group, 1)
+        for learner in (group, alone):
+            learner.high_q.layers[-1].weight.mul_(0.1)
+            learner.high_q.layers[-1].bias.mul_(0.1)
     g = torch.Generator().manual_seed(3)
     obs = torch.randn(3, 2, OBS, generator=g)
-    torch.manual_seed(1)
-    rng = np.random.default_rng(0)
     options = set()
     for t in range(12):
         new_obs = torch.randn(3, 2, OBS, generator=g)
@@ -147,22 +83,23 @@ def test_collection_is_the_one_run_collection():
         done[0, 0] = t % 4 == 1  # run 0's copy 0 ends episodes off run 1's window rhythm
         done[1, 1] = t == 7
         acted = t >= 2
-        group.generators[1].set_state(torch.get_rng_state())
         if acted:
-            want = single.behaviour_action(obs[1], single.source_outputs(obs[1]), rng)
-            got = group.behaviour_action(obs, group.source_outputs(obs), [rng] * 3)
-            torch.testing.assert_close(got[1], want, rtol=1e-5, atol=1e-6, msg=f"step {t}: action")
-        want = single.observe_step(obs[1], torch.zeros(2, ACT), new_obs[1], new_obs[1], done[1], acted)
+            want = alone.behaviour_action(obs[1:2], alone.source_outputs(obs[1:2]), [np.random.default_rng(1)])
+            got = group.behaviour_action(obs, group.source_outputs(obs), [np.random.default_rng(r) for r in range(3)])
+            assert torch.equal(got[1], want[0]), f"step {t}: action"
+        want = alone.observe_step(obs[1:2], torch.zeros(1, 2, ACT), new_obs[1:2], new_obs[1:2], done[1:2], acted)
         got = group.observe_step(obs, torch.zeros(3, 2, ACT), new_obs, new_obs, done, acted)
         for k, v in want.items():
-            torch.testing.assert_close(got[k][1], v, msg=f"step {t}: {k}")
-        options |= set(want["option"].tolist())
+            assert torch.equal(got[k][1], v[0]), f"step {t}: {k}"
+        if not acted:
+            assert (got["option"] == len(sources)).all(), f"step {t}: a warm-up step stored as a source's"
+        else:
+            options |= set(want["option"][0].tolist())
         obs = new_obs
     assert options == {0.0, 1.0, 2.0}  # sources and the low level all acted
-    state = group.collection_state(1)
-    torch.testing.assert_close(state["haar_options"], single.options)
-    torch.testing.assert_close(state["haar_countdown"], single.countdown)
-    assert torch.equal(group.option_generators[1].get_state(), single.option_rng.get_state())
+    for k, v in alone.collection_state(0).items():
+        assert torch.equal(group.collection_state(1)[k], v), k
+    assert torch.equal(group.option_generators[1].get_state(), alone.option_generators[0].get_state())
 
 
 # ===== 2. independent checks ===================================================================================

@@ -1,8 +1,8 @@
 """MULTIPOLAR on the stacked path (cuprl.learners.multipolar: GroupMultipolar, StackedMultipolarActor).
 
-1. Against the one-run `MultipolarLearner` (the reference while it exists): copied weights, the same noise, the
-   same batch give the same logged values and parameters, for run 0 of a group of one and run 1 of a group of 3.
-2. Without it (it will be deleted): the stacked actor's aggregation by hand per run, the whole update (critic at
+1. (Before the one-run `MultipolarLearner` was deleted, the stacked update equalled its update on copied weights,
+   the same noise and batch: benchmarks/results/one_path/learner_equality.log.)
+2. Independent checks: the stacked actor's aggregation by hand per run, the whole update (critic at
    s' with the next source actions, actor with W and trunk, temperature, Polyak) recomputed in float64 with
    plain torch ops and a hand-written Adam, gradient isolation between runs, and the gradient paths (no
    gradient into the actor from the critic loss, none into the sources ever).
@@ -19,10 +19,9 @@ import math
 import pytest
 import torch
 from doubles import ConstSource, LinearSource
-from torch import nn
 
 from cuprl.config import MultipolarConfig, SACConfig, TrainConfig
-from cuprl.learners.multipolar import GroupMultipolar, MultipolarLearner, load_multipolar_policy, source_means
+from cuprl.learners.multipolar import GroupMultipolar, load_multipolar_policy, source_means
 from cuprl.sources.base import RandomSource
 from cuprl.training.group import GroupTrainer, checkpoint_steps, group_configs, train_group
 from cuprl.training.loop import train
@@ -52,18 +51,6 @@ def _stack(batches: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([b[k] for b in batches]) for k in batches[0]}
 
 
-def _single_params(single: MultipolarLearner) -> dict[str, torch.Tensor]:
-    """The one-run learner's tensors in the stacked layout of one run (nn.Linear stores weight transposed)."""
-    out = {"actor.W": single.actor.W.detach()}
-    for i, lin in enumerate(m for m in single.actor.net if isinstance(m, nn.Linear)):
-        out[f"actor.{i}.weight"], out[f"actor.{i}.bias"] = lin.weight.detach().T, lin.bias.detach()[None]
-    for name in ("critic", "critic_target"):
-        for i, e in enumerate(m for m in getattr(single, name).net if hasattr(m, "weight")):
-            out[f"{name}.{i}.weight"], out[f"{name}.{i}.bias"] = e.weight.detach(), e.bias.detach()
-    out["log_alpha"] = single.log_alpha.detach().reshape(1)
-    return out
-
-
 def _run_params(group: GroupMultipolar, run: int) -> dict[str, torch.Tensor]:
     out = {"actor.W": group.actor.W.detach()[run]}
     for i, layer in enumerate(group.actor.layers):
@@ -75,66 +62,6 @@ def _run_params(group: GroupMultipolar, run: int) -> dict[str, torch.Tensor]:
     return out
 
 
-def _copy_into_run(single: MultipolarLearner, group: GroupMultipolar, run: int) -> None:
-    with torch.no_grad():
-        for k, v in _single_params(single).items():
-            _run_params(group, run)[k].copy_(v)  # views of the stacked parameters
-
-
-def _one_run(mode: str) -> MultipolarLearner:
-    """A one-run learner pushed off its start: W not ones, the target critic not the online one (so the wrong
-    W, or the wrong critic in the Bellman target, moves the values)."""
-    torch.manual_seed(3)
-    single = MultipolarLearner(OBS, ACT, SAC, MultipolarConfig(aggregation=mode), _sources())
-    with torch.no_grad():
-        single.actor.W.copy_(0.5 + torch.rand_like(single.actor.W))
-        for p in single.critic_target.parameters():
-            p.add_(0.3 * torch.randn_like(p))
-    return single
-
-
-# ===== 1. the one-run learner as reference ================================================================
-@pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("runs, run", [(1, 0), (3, 1)])
-def test_the_stacked_update_is_the_one_run_update(mode, runs, run):
-    """Run `run` of a stacked group vs `MultipolarLearner.update` on copied weights, the same batch and the same
-    noise (run r's generator set to the global state the one-run learner draws from): after 1 and after 10
-    updates the same logged values and the same parameters, to float tolerance (bmm and addmm sum in different
-    orders, foreach Adam). The other runs of the group train on batches of their own.
-
-    Whole runs cannot be compared bit for bit with the old path: the one-run learner initialises its networks
-    from the global torch generator after the env and source set-up, and draws its policy noise from that same
-    stream, while a stacked run initialises from derive_seed(seed, 9) (critics) and derive_seed(seed, 11)
-    (MULTIPOLAR's trunk) and draws its noise from derive_seed(seed, 10): different numbers from the first
-    update on. What must agree is the update as a function of weights, batch and noise: this test."""
-    single = _one_run(mode)
-    group = GroupMultipolar(list(range(runs)), OBS, ACT, SAC, MultipolarConfig(aggregation=mode), single.sources)
-    _copy_into_run(single, group, run)
-    batch = _batch(7, single.sources)
-    batches = [batch if r == run else _batch(100 + r, single.sources) for r in range(runs)]
-    stacked = _stack(batches)
-    assert set(group.extra_fields()) == {"source_mean", "next_source_mean"}
-    for i in range(10):
-        torch.manual_seed(11 + i)
-        group.generators[run].set_state(torch.get_rng_state())  # the stacked run draws the noise the old one draws
-        expected = single.update(batch)
-        got = group.update(stacked)
-        assert set(got) == set(expected)
-        for k, v in expected.items():
-            assert got[k].shape == (runs,), k
-            torch.testing.assert_close(got[k][run], v.reshape(()), **TOL, msg=f"update {i + 1}: {k}")
-        if i in (0, 9):
-            want, have = _single_params(single), _run_params(group, run)
-            for k, v in want.items():
-                torch.testing.assert_close(have[k], v.reshape(have[k].shape), **TOL, msg=f"update {i + 1}: {k}")
-    assert any(k.startswith("multipolar/w/random") for k in expected) and "multipolar/residual_abs" in expected
-    # the exported policy is the one-run learner's actor, acting through the same sources
-    obs = torch.randn(6, OBS)
-    torch.testing.assert_close(group.export_actor(run).act(obs, True), single.actor.act(obs, True), **TOL)
-    assert group.policy_card() == single.policy_card()
-
-
-# ===== 2. independent checks (no one-run learner) =========================================================
 @pytest.mark.parametrize("mode", MODES)
 def test_each_run_aggregates_with_its_own_W_by_hand(mode):
     """Two constant sources, the residual zeroed: the deterministic action is tanh(F) with F the paper's
@@ -331,6 +258,33 @@ def test_acting_samples_each_run_from_its_own_noise_with_the_stored_source_actio
         mean, log_std = ref.policy(ref.actor, obs[r], extras["source_mean"][r])
         torch.testing.assert_close(action[r].double(), torch.tanh(mean + log_std.exp() * noise[r].double()), **TOL)
         torch.testing.assert_close(group.act(obs, deterministic=True)[r].double(), torch.tanh(mean), **TOL)
+
+
+class RowSpy(RandomSource):
+    """A random source that records the row count of every query."""
+
+    def __init__(self, seed: int):
+        super().__init__(OBS, ACT, seed=seed, hidden=(8,))
+        self.rows: list[int] = []
+
+    def distribution(self, obs):
+        self.rows.append(obs.shape[0])
+        return super().distribution(obs)
+
+
+def test_the_sources_are_queried_run_by_run():
+    """source_outputs and observe_step (and acting without stored outputs) query every source once per run with
+    that run's N rows, never R * N rows at once: a matrix product's last bits depend on its row count, and a
+    run's stored source actions must not depend on its group's size. (The loop test's bitwise group-vs-alone
+    check catches a flattened query only where the sources' matmul rounds differently at 2N and N rows.)"""
+    sources = [RowSpy(1), RowSpy(2)]
+    group = GroupMultipolar([0, 1, 2], OBS, ACT, SACConfig(hidden=(16, 16), precision="fp32"), MultipolarConfig(),
+                            sources)
+    obs = torch.randn(3, 4, OBS)
+    group.source_outputs(obs)
+    group.observe_step(obs, torch.zeros(3, 4, ACT), obs, obs, torch.zeros(3, 4, dtype=torch.bool), True)
+    group.act(obs)
+    assert all(s.rows == [4] * 9 for s in sources), [s.rows for s in sources]
 
 
 def test_a_run_depends_only_on_its_own_batch():

@@ -1,9 +1,9 @@
 """PTF's stacked learner (cuprl.learners.ptf.GroupPTF) on the group trainer.
 
-1. Against the one-run `PTFLearner` on copied weights, the same noise and the same batches: the same logged
-   values and the same networks after 1 and 10 updates (before and after option_start), and the same option
-   choices during collection, for run 0 of a group of one and run 1 of a group of three.
-2. Without the one-run learner: the option step (termination, then intra-option Q) and the imitation term
+1. Collection: run 1 of a group of three chooses and keeps options exactly as the same seed alone. (Before the
+   one-run `PTFLearner` was deleted, the stacked update equalled its update on copied weights and the same
+   noise: benchmarks/results/one_path/learner_equality.log.)
+2. The update, by independent computation: the option step (termination, then intra-option Q) and the imitation term
    recomputed by hand in float64 with plain torch ops, the gradients each optimiser steps with compared
    directly (Adam's first step does not see a gradient's scale, so the per-run clip is checked on the
    gradients), and a hand-written Adam for the parameters after; runs isolated from each other, and the
@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from cuprl.config import PTFConfig, SACConfig, TrainConfig
-from cuprl.learners.ptf import GroupPTF, PTFLearner, _clip_per_run
+from cuprl.learners.ptf import GroupPTF, _clip_per_run
 from cuprl.policies.export import load_policy
 from cuprl.registry import method
 from cuprl.sources.base import RandomSource
@@ -64,114 +64,32 @@ def _stacked(batches: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([b[k] for b in batches]) for k in batches[0]}
 
 
-def _linears(module: nn.Module) -> list[nn.Linear]:
-    return [m for m in module.modules() if isinstance(m, nn.Linear)]
-
-
-def _copy_into_run(single: PTFLearner, group: GroupPTF, run: int) -> None:
-    """The one-run learner's networks into run `run` of the stacked one (nn.Linear stores weight transposed)."""
-    with torch.no_grad():
-        for lin, layer in zip(_linears(single.actor), group.actor.layers, strict=True):
-            layer.weight[run].copy_(lin.weight.T)
-            layer.bias[run, 0].copy_(lin.bias)
-        for name in ("critic", "critic_target"):
-            ens = [m for m in getattr(single, name).net if hasattr(m, "weight")]
-            for e, layer in zip(ens, getattr(group, name).layers, strict=True):
-                layer.weight[run].copy_(e.weight)
-                layer.bias[run].copy_(e.bias)
-        for name in ("option_net", "option_target"):
-            net = getattr(group, name)
-            for lin, layer in zip(_linears(getattr(single, name)), [*net.trunk, net.q_head, net.beta_head],
-                                  strict=True):
-                layer.weight[run].copy_(lin.weight.T)
-                layer.bias[run, 0].copy_(lin.bias)
-        group.log_alpha[run].copy_(single.log_alpha)
-
-
-def _assert_same_networks(single: PTFLearner, group: GroupPTF, run: int) -> None:
-    with torch.no_grad():
-        for lin, layer in zip(_linears(single.actor), group.actor.layers, strict=True):
-            torch.testing.assert_close(layer.weight[run], lin.weight.T, **TOL)
-            torch.testing.assert_close(layer.bias[run, 0], lin.bias, **TOL)
-        for name in ("critic", "critic_target"):
-            ens = [m for m in getattr(single, name).net if hasattr(m, "weight")]
-            for e, layer in zip(ens, getattr(group, name).layers, strict=True):
-                torch.testing.assert_close(layer.weight[run], e.weight, **TOL)
-                torch.testing.assert_close(layer.bias[run], e.bias, **TOL)
-        for name in ("option_net", "option_target"):
-            net = getattr(group, name)
-            for lin, layer in zip(_linears(getattr(single, name)), [*net.trunk, net.q_head, net.beta_head],
-                                  strict=True):
-                torch.testing.assert_close(layer.weight[run], lin.weight.T, **TOL, msg=name)
-                torch.testing.assert_close(layer.bias[run, 0], lin.bias, **TOL, msg=name)
-        torch.testing.assert_close(group.log_alpha[run, 0], single.log_alpha, **TOL)
-
-
-# ===== 1. the one-run learner as the reference ==================================================================
-@pytest.mark.parametrize("imitation", ["stored", "greedy"])
-@pytest.mark.parametrize("seeds, run", [([0], 0), ([5, 1, 7], 1)])
-def test_the_stacked_update_is_the_one_run_update(seeds, run, imitation):
-    """Run `run` of a stacked PTF vs `PTFLearner` on copied weights, the same SAC noise (run r's generator set to
-    the global state the one-run learner draws from) and the same batches (the other runs get other batches):
-    the same logged values after 1 update and after each of 10 (option_start at the 6th: the keys and zeros before
-    it, the option steps, two target refreshes after), and the same networks at the end (float tolerance: bmm
-    and addmm sum in different orders).
-
-    Whole runs cannot equal the old path bit for bit: the one-run learner initialises its networks from the
-    global torch generator and draws its SAC noise from it, where a stacked run has its own init generators
-    (derive_seed(seed, 9) and, for the option network, derive_seed(seed, 12)) and its own noise stream
-    (derive_seed(seed, 10)); only the option generator (derive_seed(seed, 7)) is the same stream."""
-    cfg = _ptf(imitation_option=imitation)
-    sources = _sources()
-    single = PTFLearner(OBS, ACT, SAC, cfg, sources, seed=seeds[run])
-    group = GroupPTF(seeds, OBS, ACT, SAC, cfg, sources)
-    _copy_into_run(single, group, run)
-    for i in range(10):
-        single.env_step = group.env_step = i
-        batches = [_batch(100 * i + r + (0 if r == run else 50), sources) for r in range(len(seeds))]
-        torch.manual_seed(1000 + i)
-        group.generators[run].set_state(torch.get_rng_state())  # the stacked run draws the noise SAC draws
-        expected = single.update(batches[run])
-        got = group.update(_stacked(batches))
-        assert set(got) == set(expected), i
-        for k, v in expected.items():
-            assert got[k].shape == (len(seeds),), k
-            torch.testing.assert_close(got[k][run], v.float(), **TOL, msg=f"update {i}: {k}")
-        if i == 0:
-            _assert_same_networks(single, group, run)
-    assert expected["ptf/option_active"] == 1.0 and single.option_updates == group.option_updates == 5
-    _assert_same_networks(single, group, run)
-
-
-@pytest.mark.parametrize("seeds, run", [([0], 0), ([5, 1, 7], 1)])
-def test_options_during_collection_are_the_one_run_options(seeds, run):
+def test_a_run_collects_as_the_seed_alone():
     """observe_step over 15 env steps (epsilon falling from 1 to 0, beta ~ 0.5 at init: options kept and
-    terminated, chosen at random and greedily) with the same observations and episode ends: the same stored
-    option and the same active options at every step; the option generator is the same stream
-    (derive_seed(seed, 7)) without any copying."""
+    terminated, chosen at random and greedily) with episodes ending at other steps in the other runs: run 1 of a
+    group of three stores exactly the options the same seed stores alone (a group of one, the same init by
+    design), and its option generator is the same stream. A run that drew for another run's episode end, or
+    from another run's generator, would leave the seed alone here."""
     cfg, sources, n = _ptf(), _sources(), 4
-    single = PTFLearner(OBS, ACT, SAC, cfg, sources, seed=seeds[run])
-    group = GroupPTF(seeds, OBS, ACT, SAC, cfg, sources)
-    _copy_into_run(single, group, run)
+    group, alone = GroupPTF([5, 1, 7], OBS, ACT, SAC, cfg, sources), GroupPTF([1], OBS, ACT, SAC, cfg, sources)
     g = torch.Generator().manual_seed(3)
     kinds = set()
     for t in range(15):
-        single.env_step = group.env_step = t
-        obs, next_obs, new_obs = (torch.randn(len(seeds), n, OBS, generator=g) for _ in range(3))
-        done = torch.rand(len(seeds), n, generator=g) < 0.2
-        action = torch.rand(len(seeds), n, ACT, generator=g)
-        before = single.options
-        expected = single.observe_step(obs[run], action[run], next_obs[run], new_obs[run], done[run], True)
+        alone.env_step = group.env_step = t
+        obs, next_obs, new_obs = (torch.randn(3, n, OBS, generator=g) for _ in range(3))
+        done = torch.rand(3, n, generator=g) < 0.2
+        action = torch.rand(3, n, ACT, generator=g)
+        before = None if alone.options is None else alone.options.clone()
+        expected = alone.observe_step(obs[1:2], action[1:2], next_obs[1:2], new_obs[1:2], done[1:2], True)
         got = group.observe_step(obs, action, next_obs, new_obs, done, True)
-        assert torch.equal(got["option"][run], expected["option"]), t
-        assert torch.equal(group.options[run], single.options), t
+        assert torch.equal(got["option"][1], expected["option"][0]), t
+        assert torch.equal(group.options[1], alone.options[0]), t
         if before is not None:
-            kinds |= {"kept"} if (single.options == before).any() else set()
-            kinds |= {"changed"} if (single.options != before).any() else set()
+            kinds |= {"kept"} if (alone.options == before).any() else set()
+            kinds |= {"changed"} if (alone.options != before).any() else set()
     assert kinds == {"kept", "changed"}
-    state = group.run_state(run)
-    assert torch.equal(state["ptf_options"], single.state_dict()["ptf_options"])
-    assert torch.equal(state["ptf_rng"], single.state_dict()["ptf_rng"])
+    for key in ("ptf_options", "ptf_rng"):
+        assert torch.equal(group.run_state(1)[key], alone.run_state(0)[key]), key
 
 
 # ===== 2. independent checks ===================================================================================

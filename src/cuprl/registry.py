@@ -2,9 +2,10 @@
 resumable learning rates, the sweeps' method list, the cost estimates and the methods table of
 docs/architecture.md all come from `METHODS`.
 
-Adding a method: write its module (a learner implementing `cuprl.learners.contract.OffPolicyLearner`
-and a `build(cfg, obs_dim, act_dim, sources)` function), then add one `Method(...)` below. A method
-with options also adds its config dataclass and one field to `TrainConfig` (named by `config_section`).
+Adding a method: write its module (a stacked learner implementing `cuprl.learners.contract.OffPolicyLearner`,
+usually a `cuprl.learners.grouped.GroupSAC` subclass, and a `build(cfg, seeds, obs_dim, act_dim, sources)`
+function), then add one `Method(...)` below (docs/architecture.md has a worked example). A method with options
+also adds its config dataclass and one field to `TrainConfig` (named by `config_section`).
 
 No torch and no other cuprl import here: `cuprl --help` and config.py read this module.
 """
@@ -17,8 +18,8 @@ from typing import Any, Literal
 
 ON_POLICY = "cuprl.training.onpolicy:OnPolicyTrainer"
 GROUPED = "cuprl.training.group:GroupOfOne"
-"""SAC and CUP: the stacked learner of cuprl.learners.grouped, whose group of one is a single run (`--seed N`)
-and which trains many seeds in one process (`--seeds`)"""
+"""every off-policy method: its stacked learner (cuprl.learners.grouped) trained by the group trainer, whose
+group of one is a single run (`--seed N`) and which trains many seeds in one process (`--seeds`)"""
 
 
 @dataclass(frozen=True)
@@ -34,12 +35,11 @@ class Method:
     summary: str
     """one line: how it uses the sources (the docs table)"""
     build: str
-    """"module:function" of the learner factory, `function(cfg, obs_dim, act_dim, sources) -> learner`"""
+    """"module:function" of the learner factory: an off-policy method's stacked learner for the runs of `seeds`,
+    `function(cfg, seeds, obs_dim, act_dim, sources)`; an on-policy one's `function(cfg, obs_dim, act_dim,
+    sources)`"""
     trainer: str = GROUPED
-    """"module:Class" of the trainer that runs it"""
-    stacked: str | None = None
-    """"module:function" of its stacked learner, `function(cfg, seeds, obs_dim, act_dim, sources)`
-    (cuprl.learners.grouped): the off-policy methods that train seeds side by side (`--seeds`)"""
+    """"module:Class" of the trainer that runs it (off-policy: the group trainer; MAMBA: its own)"""
     uses_sources: bool = True
     """needs --sources"""
     config_section: str | None = None
@@ -57,15 +57,14 @@ class Method:
 
     @property
     def grouped(self) -> bool:
-        """Trains several seeds in one process (`cuprl train --seeds`): it has a stacked learner, and its
-        trainer is the group trainer (`--seed N` is the group of one)."""
-        return self.stacked is not None
+        """Trains several seeds in one process (`cuprl train --seeds`): a stacked learner and the group trainer
+        (`--seed N` is the group of one)."""
+        return self.trainer == GROUPED
 
-    def build_learner(self, cfg: Any, obs_dim: int, act_dim: int, sources: list) -> Any:
-        return _resolve(self.build)(cfg, obs_dim, act_dim, sources)
-
-    def build_stacked(self, cfg: Any, seeds: list[int], obs_dim: int, act_dim: int, sources: list) -> Any:
-        return _resolve(self.stacked)(cfg, seeds, obs_dim, act_dim, sources)
+    def build_learner(self, *args: Any) -> Any:
+        """The learner: `(cfg, seeds, obs_dim, act_dim, sources)` off-policy, `(cfg, obs_dim, act_dim, sources)`
+        on-policy (`build`)."""
+        return _resolve(self.build)(*args)
 
     def trainer_class(self) -> type:
         return _resolve(self.trainer)
@@ -76,27 +75,22 @@ _SAC_LRS = {"actor_opt": "sac.actor_lr", "critic_opt": "sac.critic_lr", "alpha_o
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("sac", "SAC", "Haarnoja et al., ICML 2018",
            "no sources: the base learner every other off-policy method extends",
-           "cuprl.learners.sac:build", stacked="cuprl.learners.grouped:build_sac",
-           uses_sources=False, config_section="sac",
+           "cuprl.learners.grouped:build_sac", uses_sources=False, config_section="sac",
            optimizer_lrs=_SAC_LRS, docs="docs/design.md"),
     Method("cup", "CUP", "Zhang, Li, Zhang, NeurIPS 2022",
            "the critic picks the best candidate per state; the actor loss gains beta_s * KL to that guidance",
-           "cuprl.learners.cup:build", stacked="cuprl.learners.grouped:build_cup",
-           config_section="cup", optimizer_lrs=_SAC_LRS,
+           "cuprl.learners.grouped:build_cup", config_section="cup", optimizer_lrs=_SAC_LRS,
            cost_vs_sac=1.4, docs="docs/design.md"),
     Method("multipolar", "MULTIPOLAR", "Barekatain, Yonetani, Hamaya, IJCAI-PRICAI 2020",
            "the actor's mean is a learned weighting of the source actions plus a residual",
-           "cuprl.learners.multipolar:build", stacked="cuprl.learners.multipolar:build_stacked",
-           config_section="multipolar", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.01),
+           "cuprl.learners.multipolar:build", config_section="multipolar", optimizer_lrs=_SAC_LRS, cost_vs_sac=1.01),
     Method("ptf", "PTF", "Yang, Hao, Meng et al., IJCAI 2020",
            "an option network picks the source the actor imitates (decaying KL term)",
-           "cuprl.learners.ptf:build", stacked="cuprl.learners.ptf:build_stacked",
-           config_section="ptf", cost_vs_sac=1.11,
+           "cuprl.learners.ptf:build", config_section="ptf", cost_vs_sac=1.11,
            optimizer_lrs={**_SAC_LRS, "option_q_opt": "ptf.option_lr", "option_beta_opt": "ptf.termination_lr"}),
     Method("haar", "HAAR", "Li, Wang, Hsu, Bagnell, NeurIPS 2019",
            "a high level picks a source or the SAC low level every k steps; advantage-based auxiliary reward",
-           "cuprl.learners.haar:build", stacked="cuprl.learners.haar:build_stacked",
-           config_section="haar", cost_vs_sac=1.66,
+           "cuprl.learners.haar:build", config_section="haar", cost_vs_sac=1.66,
            optimizer_lrs={**_SAC_LRS, "high_opt": "haar.high_lr", "high_alpha_opt": "haar.high_alpha_lr"}),
     Method("mamba", "MAMBA", "Cheng, Kolobov, Agarwal, NeurIPS 2020",
            "on-policy (PPO): roll-ins by the learner, roll-outs by the sources, max-over-sources value baseline",

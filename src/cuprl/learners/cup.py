@@ -1,4 +1,5 @@
-"""CUP: Critic-Guided Policy Reuse (Zhang, Li, Zhang, NeurIPS 2022), on top of the SAC learner.
+"""CUP: Critic-Guided Policy Reuse (Zhang, Li, Zhang, NeurIPS 2022): the paper's pieces as pure functions
+(the learner, on top of SAC's, is `cuprl.learners.grouped.GroupCUP`).
 
 At every sampled state the candidates are the n fixed sources and the current target policy. Each
 is scored by the target critic (Eq. 7); the best one per state is the guidance policy; the actor
@@ -11,22 +12,16 @@ Deviations from the paper / the authors' code (each a CUPConfig field; see docs/
   reproduces our reading of it, for comparing with their curves.
 - `kl_start` counts env transitions (paper table 500k; the authors' code starts at 150k).
 - `guided_exploration` > 0 acts with the guidance policy's sample during collection (QMP/IOB idea,
-  not in the paper; off by default): `CUPLearner.behaviour_action`.
+  not in the paper; off by default): `GroupCUP.behaviour_action`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from functools import partial
 
-import numpy as np
 import torch
 
-from cuprl.config import CUPConfig, SACConfig, TrainConfig
-from cuprl.learners.sac import SACLearner
-from cuprl.policies.networks import LOG_SQRT_2PI, sample_tanh_gaussian, tanh_log_det
-from cuprl.precision import auto_precision
-from cuprl.sources.base import SourcePolicy
+from cuprl.policies.networks import LOG_SQRT_2PI, tanh_log_det
 
 TARGET = "target"
 
@@ -118,126 +113,3 @@ def authors_kl(
     mp, mq = torch.tanh(mean_p), torch.tanh(mean_q)
     per_dim = 0.5 * (log_std_q - log_std_p + (log_std_p.exp() + (mp - mq).pow(2)) / log_std_q.exp() - 1.0)
     return per_dim.mean(-1) / num_candidates
-
-
-# ----- the learner -------------------------------------------------------------------------------
-class CUPLearner(SACLearner):
-    """SAC whose actor loss gains CUP's guidance term once `env_step >= cfg.kl_start`."""
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        sac_cfg: SACConfig,
-        cup_cfg: CUPConfig,
-        sources: list[SourcePolicy],
-        device: str | torch.device = "cpu",
-    ):
-        super().__init__(obs_dim, act_dim, sac_cfg, device)
-        if not sources:
-            raise ValueError("CUP needs at least one source policy")
-        self.cup, self.sources = cup_cfg, list(sources)
-        self.candidate_names = [s.name for s in self.sources] + [TARGET]
-        self.env_step = 0
-        self.score_precision = cup_cfg.score_precision  # `auto` in a learner built directly: cuprl.precision
-        if self.score_precision == "auto":
-            rows = cup_cfg.num_samples * sac_cfg.batch_size * len(self.candidate_names)
-            self.score_precision, _ = auto_precision("score", self.device, obs_dim + act_dim, sac_cfg.hidden, rows)
-
-    # Source outputs enter the buffer with each transition (paper appendix), queried in one batch.
-    def extra_fields(self) -> dict[str, tuple[int, ...]]:
-        n, a = len(self.sources), self.act_dim
-        return {"source_mean": (n, a), "source_log_std": (n, a)}
-
-    @torch.no_grad()
-    def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every source's pre-tanh (mean, log_std) at `obs`, stacked (B, n, A). (Built by `make_learner`,
-        the sources already have TrainConfig.source_mean_limit applied: `MeanLimitedSource`.)"""
-        outs = [s.distribution(obs) for s in self.sources]
-        mean = torch.stack([m for m, _ in outs], dim=1)
-        return {"source_mean": mean, "source_log_std": torch.stack([ls for _, ls in outs], dim=1)}
-
-    def guidance(
-        self,
-        obs: torch.Tensor,
-        source_mean: torch.Tensor,
-        source_log_std: torch.Tensor,
-        target_mean: torch.Tensor,
-        target_log_std: torch.Tensor,
-        generator: torch.Generator | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """Score all candidates, pick the guidance per state, and weight it (Eqs. 7 and 12)."""
-        means = torch.cat([source_mean, target_mean.detach().unsqueeze(1)], dim=1)
-        log_stds = torch.cat([source_log_std, target_log_std.detach().unsqueeze(1)], dim=1)
-        dtype = torch.bfloat16 if self.score_precision == "bf16" else torch.float32
-        with torch.no_grad():
-            scores = candidate_scores(
-                partial(self.critic_target.evaluate, dtype=dtype), obs, means, log_stds, self.alpha,
-                self.cup.num_samples, self.cup.critic_reduce, self.cup.score_log_prob, generator,
-            )
-        index, ea = select_guidance(scores)
-        weight = regularization_weight(ea, scores[:, -1], self.cup.beta1, self.cup.beta2)
-        rows = torch.arange(obs.shape[0], device=obs.device)
-        return {
-            "index": index,
-            "ea": ea,
-            "weight": weight,
-            "scores": scores,
-            "mean": means[rows, index],
-            "log_std": log_stds[rows, index],
-        }
-
-    def selection_info(self, g: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Logged per update: the share of states guided by each candidate, mean EA and weight."""
-        select = torch.nn.functional.one_hot(g["index"], len(self.candidate_names)).float().mean(0)
-        info = {f"cup/select/{name}": select[i] for i, name in enumerate(self.candidate_names)}
-        info.update({"cup/ea": g["ea"].mean(), "cup/weight": g["weight"].mean()})
-        return info
-
-    def actor_regularizer(self, batch, mean, log_std):
-        """beta_s * KL(pi_target || pi_guidance), averaged over the batch (Eq. 11), from kl_start on.
-
-        Before kl_start nothing is scored (as in the authors' code): the KL is off, so scoring would
-        be thrown away. With `cup.preview_every` = N > 0 every N-th update still scores the batch for
-        the selection columns only, with its own noise generator, so training is the same either way.
-        """
-        zero = torch.zeros((), device=self.device)
-        if self.env_step < self.cup.kl_start:
-            info = {"cup/active": zero}
-            every = self.cup.preview_every
-            if every > 0 and self.num_updates % every == 0:
-                gen = torch.Generator(device=self.device).manual_seed(self.num_updates)
-                g = self.guidance(batch["obs"], batch["source_mean"], batch["source_log_std"], mean, log_std, gen)
-                info.update(self.selection_info(g))
-            return zero, info
-        g = self.guidance(batch["obs"], batch["source_mean"], batch["source_log_std"], mean, log_std)
-        if self.cup.kl_form == "exact":
-            kl = gaussian_kl(mean, log_std, g["mean"], g["log_std"])
-        else:
-            kl = authors_kl(mean, log_std, g["mean"], g["log_std"], len(self.candidate_names))
-        info = self.selection_info(g)
-        info.update({"cup/kl": kl.detach().mean(), "cup/active": torch.ones((), device=self.device)})
-        return (g["weight"] * kl).mean(), info
-
-    @torch.no_grad()
-    def behaviour_action(
-        self, obs: torch.Tensor, extras: dict[str, torch.Tensor], rng: np.random.Generator
-    ) -> torch.Tensor:
-        """Guided exploration (`cup.guided_exploration` = P > 0, not in the paper): each env copy acts
-        with a sample of the guidance policy with probability P (one uniform of `rng` per copy, drawn
-        after the policy's sample), else with the policy's sample. One actor forward serves both."""
-        mean, log_std = self.actor(obs)
-        action, _ = sample_tanh_gaussian(mean, log_std)  # what `act(obs)` draws
-        p = self.cup.guided_exploration
-        if p <= 0:
-            return action
-        guided = torch.as_tensor(rng.random(obs.shape[0]) < p, device=self.device)
-        if not guided.any():
-            return action
-        g = self.guidance(obs, extras["source_mean"], extras["source_log_std"], mean, log_std)
-        return torch.where(guided[:, None], torch.tanh(g["mean"] + g["log_std"].exp() * torch.randn_like(g["mean"])),
-                           action)
-
-def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> CUPLearner:
-    """The registry's factory (cuprl.registry)."""
-    return CUPLearner(obs_dim, act_dim, cfg.sac, cfg.cup, sources, cfg.device)

@@ -1,5 +1,7 @@
-"""SAC and CUP for R runs at once: the networks of R seeds stacked along a leading run axis (one batched
-matmul per layer, one optimiser step for all runs), each run with its own noise generator.
+"""The learners of every off-policy method: SAC (`GroupSAC`) and CUP (`GroupCUP`) here, the baselines on
+`GroupSAC` in their own modules. R runs at once: the networks of R seeds stacked along a leading run axis (one
+batched matmul per layer, one optimiser step for all runs), each run with its own noise generator; R = 1 is
+`--seed N`.
 
 The runs of a group differ only in their seed. Everything is per run: parameters, Adam moments, the
 temperature, the noise stream, and (in the trainer, cuprl.training.group) env copies, replay buffer,
@@ -10,8 +12,7 @@ Adam is elementwise, so one Adam over stacked tensors is R Adams.
 
 Run r's state (`run_state(r)`) is its slice of every tensor, the same whatever the group size: a seed
 trained in a group of 6 is checkpointed exactly as the one-run group `--seed N` would checkpoint it, and
-either can resume the other's run directory. `GroupSAC.update` is the wiring of `SACLearner.update`
-with the run axis (the baselines still run on `SACLearner`, one run per process: docs/architecture.md).
+either can resume the other's run directory. The hooks the group trainer calls: `cuprl.learners.contract`.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ def random_batch(learner: GroupSAC, batch: int, generator: torch.Generator) -> d
 
 
 class GroupSAC:
-    """SAC (paper Eq. 3, as `SACLearner`) for the runs of `seeds`, stacked. Batches are (R, B, ...)."""
+    """SAC (paper Eq. 3: twin critics, clipped double-Q target, learned temperature) for the runs of `seeds`,
+    stacked. Batches are (R, B, ...)."""
 
     def __init__(self, seeds: list[int], obs_dim: int, act_dim: int, cfg: SACConfig,
                  device: str | torch.device = "cpu"):
@@ -272,7 +274,11 @@ class GroupSAC:
 
 
 class GroupCUP(GroupSAC):
-    """CUP (as `CUPLearner`: Eqs. 7, 11, 12) for stacked runs; the sources are shared by every run."""
+    """CUP (Eqs. 7, 11, 12) for stacked runs, on SAC's update; the sources are shared by every run.
+
+    Before kl_start nothing is scored (as in the authors' code): the KL is off, so scoring would be thrown
+    away. With `cup.preview_every` = N > 0 every N-th update still scores the batch for the selection columns
+    only, with its own noise generator, so training is the same either way."""
 
     def __init__(self, seeds: list[int], obs_dim: int, act_dim: int, sac_cfg: SACConfig, cup_cfg: CUPConfig,
                  sources: list[SourcePolicy], device: str | torch.device = "cpu"):
@@ -304,7 +310,8 @@ class GroupCUP(GroupSAC):
 
     def guidance(self, obs, source_mean, source_log_std, target_mean, target_log_std,
                  noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Eqs. 7 and 12 for every run (`CUPLearner.guidance`): obs (R, B, D), source_* (R, B, n, A),
+        """Score every candidate, pick the guidance per state and weight it (Eqs. 7 and 12) for every run:
+        obs (R, B, D), source_* (R, B, n, A),
         target_* (R, B, A). `noise` (k, R, B, C, A), else run r's from its own generator."""
         means = torch.cat([source_mean, target_mean.detach().unsqueeze(-2)], dim=-2)
         log_stds = torch.cat([source_log_std, target_log_std.detach().unsqueeze(-2)], dim=-2)
@@ -333,7 +340,7 @@ class GroupCUP(GroupSAC):
         return info
 
     def actor_regularizer(self, batch, mean, log_std):
-        """beta_s * KL(pi_target || pi_guidance) per run, from kl_start on (`CUPLearner.actor_regularizer`)."""
+        """beta_s * KL(pi_target || pi_guidance) per run, averaged over its batch (Eq. 11), from kl_start on."""
         zeros = torch.zeros(self.runs, device=self.device)
         if self.env_step < self.cup.kl_start:
             info = {"cup/active": zeros}
@@ -341,7 +348,7 @@ class GroupCUP(GroupSAC):
             if every > 0 and self.num_updates % every == 0:  # its own noise: training is the same for any N
                 gen = torch.Generator(device=self.device).manual_seed(self.num_updates)
                 shape = (self.cup.num_samples, batch["obs"].shape[1], len(self.candidate_names), self.act_dim)
-                # the noise a one-run CUPLearner would draw, the same for every run
+                # one draw for every run (the same noise whatever the group's size)
                 noise = torch.randn(shape, generator=gen, device=self.device).unsqueeze(1).expand(
                     -1, self.runs, -1, -1, -1)
                 g = self.guidance(batch["obs"], batch["source_mean"], batch["source_log_std"], mean, log_std, noise)
@@ -360,7 +367,8 @@ class GroupCUP(GroupSAC):
     def behaviour_action(self, obs: torch.Tensor, extras: dict[str, torch.Tensor],
                          rngs: list[np.random.Generator]) -> torch.Tensor:
         """Guided exploration (`cup.guided_exploration` = P > 0, not in the paper), per run as
-        `CUPLearner.behaviour_action`: each env copy acts with a guidance sample with probability P."""
+        each env copy acts with a guidance sample with probability P (one uniform of the run's action generator
+        per copy), else with the policy's sample."""
         mean, log_std = self.actor(obs)
         eps = stacked_randn(tuple(mean.shape[1:]), self.generators, self.device)
         action, _ = sample_tanh_gaussian(mean, log_std, noise=eps)
@@ -368,7 +376,7 @@ class GroupCUP(GroupSAC):
         if p <= 0:
             return action
         guided = torch.as_tensor(np.stack([rng.random(obs.shape[1]) < p for rng in rngs]), device=self.device)
-        # unlike CUPLearner, every run scores even when none of its copies is guided this step: each run's
+        # every run scores even when none of its copies is guided this step: each run's
         # noise stream must not depend on the other runs of its group
         g = self.guidance(obs, extras["source_mean"], extras["source_log_std"], mean, log_std)
         noise = stacked_randn(tuple(g["mean"].shape[1:]), self.generators, self.device)
@@ -387,34 +395,11 @@ def build_cup(cfg: Any, seeds: list[int], obs_dim: int, act_dim: int, sources: l
 
 def build_group(algo: str, seeds: list[int], cfg: Any, obs_dim: int, act_dim: int,
                 sources: list[SourcePolicy]) -> GroupSAC:
-    """The stacked learner of `algo` for `seeds` (cuprl.registry's `stacked` factory); `cfg` is the runs'
-    shared TrainConfig."""
+    """The stacked learner of `algo` for `seeds` (cuprl.registry's factory); `cfg` is the runs' shared
+    TrainConfig."""
     from cuprl.registry import method
 
     m = method(algo)
-    if m.stacked is None:
-        raise ValueError(f"--algo {algo} has no stacked learner; train its seeds one per process")
-    return m.build_stacked(cfg, seeds, obs_dim, act_dim, sources)
-
-
-def load_into_single(learner: Any, state: dict[str, Any]) -> None:
-    """Put a run's stacked-layout networks (`GroupSAC.run_state`) into a one-run `SACLearner`/`CUPLearner`
-    (nn.Linear actor, QEnsemble critics) for analyses that score with it (cuprl.analysis); optimiser
-    moments are not carried over, so the result is for inference, not for training on."""
-    def linear_keys(n: int) -> list[int]:
-        return [2 * i for i in range(n)]  # nn.Sequential positions of the Linear layers (ReLUs between)
-
-    actor = state["actor"]
-    n = len({k.split(".")[1] for k in actor})
-    learner.actor.load_state_dict({
-        **{f"net.{j}.weight": actor[f"layers.{i}.weight"].T for i, j in enumerate(linear_keys(n))},
-        **{f"net.{j}.bias": actor[f"layers.{i}.bias"][0] for i, j in enumerate(linear_keys(n))},
-    })
-    for name in ("critic", "critic_target"):
-        critic = state[name]
-        getattr(learner, name).load_state_dict({
-            f"net.{j}.{p}": critic[f"layers.{i}.{p}"] for i, j in enumerate(linear_keys(n)) for p in ("weight", "bias")
-        })
-    with torch.no_grad():
-        learner.log_alpha.copy_(state["log_alpha"].reshape(()))
-    learner.num_updates = int(state["num_updates"])
+    if not m.grouped:
+        raise ValueError(f"--algo {algo} is on-policy and has no stacked learner; its trainer is {m.trainer}")
+    return m.build_learner(cfg, seeds, obs_dim, act_dim, sources)

@@ -21,8 +21,7 @@ from cuprl.config import HAARConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.grouped import GroupSAC
-from cuprl.learners.sac import SACLearner, critic_loss, soft_bellman_target
-from cuprl.policies.networks import mlp
+from cuprl.learners.sac import critic_loss, soft_bellman_target
 from cuprl.policies.stacked import _run_forward, _stack, stacked_randn
 from cuprl.sources.base import SourcePolicy
 
@@ -82,242 +81,12 @@ def weighted_critic_loss(q: torch.Tensor, target: torch.Tensor, weight: torch.Te
     return ((se * weight.unsqueeze(-2)).sum(dim=-1) / weight.sum(dim=-1, keepdim=True).clamp(min=1.0)).sum(dim=-1)
 
 
-class OptionQ(nn.Module):
-    """Q_h(s, .) over the options, `num_heads` independent MLP heads; forward gives (heads, B, O)."""
-
-    def __init__(self, obs_dim: int, num_options: int, hidden: tuple[int, ...], num_heads: int = 2):
-        super().__init__()
-        self.heads = nn.ModuleList(mlp(obs_dim, tuple(hidden), num_options) for _ in range(num_heads))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.stack([h(obs) for h in self.heads])
-
-
-# ----- the learner -----------------------------------------------------------------------------------
-class HAARLearner(SACLearner):
-    """SAC low level (the actor) + a discrete-SAC high level choosing among the sources and the actor."""
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        sac_cfg: SACConfig,
-        haar_cfg: HAARConfig,
-        sources: list[SourcePolicy],
-        device: str | torch.device = "cpu",
-        seed: int = 0,
-    ):
-        super().__init__(obs_dim, act_dim, sac_cfg, device)
-        if not sources:
-            raise CuprlError("HAAR needs at least one source policy (--sources)")
-        _validate(haar_cfg)
-        self.haar, self.sources = haar_cfg, list(sources)
-        self.low_option = len(self.sources)  # option n: the trainable low-level policy (the SAC actor)
-        self.num_options = len(self.sources) + 1
-        self.option_names = [s.name for s in self.sources] + ["low-level"]
-        hidden = tuple(haar_cfg.high_hidden or sac_cfg.hidden)
-        self.high_q = OptionQ(obs_dim, self.num_options, hidden).to(self.device)
-        self.high_q_target = copy.deepcopy(self.high_q).requires_grad_(False)
-        self.high_opt = torch.optim.Adam(self.high_q.parameters(), lr=haar_cfg.high_lr)
-        self.high_log_alpha = torch.tensor(
-            math.log(haar_cfg.high_init_temperature), device=self.device, requires_grad=True
-        )
-        self.high_alpha_opt = torch.optim.Adam([self.high_log_alpha], lr=haar_cfg.high_alpha_lr)
-        self.high_target_entropy = haar_cfg.high_target_entropy_ratio * math.log(self.num_options)
-        # per env copy: active option, steps left in its window, the window's start observation
-        self.options: torch.Tensor | None = None
-        self.countdown: torch.Tensor | None = None
-        self.window_obs: torch.Tensor | None = None
-        self.option_rng = torch.Generator()
-        self.option_rng.manual_seed(derive_seed(seed, HAAR_TAG))
-
-    @property
-    def high_alpha(self) -> torch.Tensor:
-        return self.high_log_alpha.detach().exp()
-
-    # -- collection ------------------------------------------------------------------------------------
-    def extra_fields(self) -> dict[str, tuple[int, ...]]:
-        k, a = len(self.sources), self.act_dim
-        return {"source_mean": (k, a), "source_log_std": (k, a), "option": (), "window_end": (),
-                "window_obs": (self.obs_dim,)}
-
-    @torch.no_grad()
-    def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        outs = [s.distribution(obs) for s in self.sources]
-        return {
-            "source_mean": torch.stack([m for m, _ in outs], dim=1),
-            "source_log_std": torch.stack([ls for _, ls in outs], dim=1),
-        }
-
-    @torch.no_grad()
-    def choose_options(self, obs: torch.Tensor) -> torch.Tensor:
-        """One draw per row from pi_h(.|s) = softmax(min_heads Q_h(s, .) / alpha_h), by inverse CDF with the
-        learner's own generator (one uniform per row, whatever the values)."""
-        probs = option_log_policy(self.high_q(obs).min(dim=0).values, self.high_alpha).exp()
-        u = torch.rand(obs.shape[0], generator=self.option_rng).to(probs.device)
-        return (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1).clamp(max=self.num_options - 1)
-
-    def _ensure_windows(self, obs: torch.Tensor) -> None:
-        if self.options is None or self.options.shape[0] != obs.shape[0]:
-            self.options = self.choose_options(obs)
-            self.countdown = torch.full((obs.shape[0],), self.haar.option_every, dtype=torch.long,
-                                        device=self.options.device)
-            self.window_obs = obs.detach().clone()
-
-    @torch.no_grad()
-    def behaviour_action(self, obs, extras, rng) -> torch.Tensor:
-        """The action executed: a sample of the active source where a source option runs, else the actor's."""
-        action = self.act(obs)
-        self._ensure_windows(obs)
-        mean, log_std = extras["source_mean"], extras["source_log_std"]
-        rows = torch.arange(obs.shape[0], device=mean.device)
-        idx = self.options.clamp(max=self.low_option - 1)
-        m, ls = mean[rows, idx], log_std[rows, idx]
-        src_action = torch.tanh(m + ls.exp() * torch.randn_like(m))
-        return torch.where((self.options < self.low_option).unsqueeze(-1), src_action, action)
-
-    @torch.no_grad()
-    def observe_step(
-        self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        next_obs: torch.Tensor,
-        new_obs: torch.Tensor,
-        done: torch.Tensor,
-        policy_acted: bool,
-    ) -> dict[str, torch.Tensor]:
-        """Store (active option, window ends after this step, window-start obs); start new windows (a fresh
-        option drawn at new_obs) where k steps have run or the episode ended. Warm-up steps
-        (`policy_acted` False) are stored as the low level's (docs/baselines.md, HAAR deviation 5)."""
-        self._ensure_windows(obs)
-        active = self.options if policy_acted else torch.full_like(self.options, self.low_option)
-        start = self.window_obs
-        countdown = self.countdown - 1
-        end = (countdown <= 0) | done.to(countdown.device).bool()
-        if end.any():
-            fresh = self.choose_options(new_obs)
-            self.options = torch.where(end, fresh, self.options)
-            countdown = torch.where(end, torch.full_like(countdown, self.haar.option_every), countdown)
-            self.window_obs = torch.where(end.unsqueeze(-1), new_obs.to(start.dtype), start)
-        self.countdown = countdown
-        return {"option": active.float(), "window_end": end.float(), "window_obs": start}
-
-    # -- one update ---------------------------------------------------------------------------------------
-    def critic_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """SAC's critic step on the low-level reward, weighted by batch["low_weight"] (own / all)."""
-        weight = batch["low_weight"]
-        with self.autocast():
-            with torch.no_grad():
-                next_action, next_log_prob, _, _ = self.sample_policy(batch, "next_obs")
-                next_q = self.critic_target(batch["next_obs"], next_action).float()
-                target = soft_bellman_target(
-                    batch["reward"], batch["terminated"], next_q, next_log_prob.float(), self.alpha, self.cfg.gamma
-                )
-            q = self.critic(batch["obs"], batch["action"]).float()
-            loss_q = weighted_critic_loss(q, target, weight)
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss_q.backward()
-        self.critic_opt.step()
-        q_mean = (q.detach().mean(0) * weight).sum() / weight.sum().clamp(min=1.0)
-        return {"loss/critic": loss_q.detach(), "train/q": q_mean}
-
-    def low_level_batch(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The batch with reward r_aux (+ w * r) and the low-level weights, r_aux from the target high level."""
-        option = batch["option"].long()
-        with torch.no_grad():
-            q_start = self.high_q_target(batch["window_obs"]).min(dim=0).values
-            r_aux = auxiliary_reward(q_start, option, self.high_alpha, self.haar.option_every)
-        if self.haar.low_level_data == "own":
-            weight = (option == self.low_option).float()
-        else:
-            weight = torch.ones_like(r_aux)
-        reward = r_aux + self.haar.env_reward_weight * batch["reward"]
-        return {**batch, "reward": reward, "low_weight": weight, "r_aux": r_aux}
-
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        low = self.low_level_batch(batch)
-        info = super().update(low)  # critic (weighted), actor + temperature, target critics
-        weight = low["low_weight"]
-        info["haar/r_aux"] = low["r_aux"].mean()
-        info["haar/r_aux_low"] = (low["r_aux"] * weight).sum() / weight.sum().clamp(min=1.0)
-        info["haar/low_data_fraction"] = weight.mean()
-        info.update(self.high_step(batch))
-        return info
-
-    def high_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """One Adam step on the high-level Q loss, one on its temperature, then Polyak on its target."""
-        option = batch["option"].long()
-        alpha = self.high_alpha
-        with torch.no_grad():
-            q_next = self.high_q_target(batch["next_obs"]).min(dim=0).values
-            q_next_option = q_next.gather(-1, option.unsqueeze(-1)).squeeze(-1)
-            target = high_level_target(batch["reward"], batch["terminated"], batch["window_end"], q_next_option,
-                                       soft_value(q_next, alpha), self.cfg.gamma)
-        q_all = self.high_q(batch["obs"])  # (heads, B, O)
-        q = q_all.gather(-1, option.view(1, -1, 1).expand(q_all.shape[0], -1, 1)).squeeze(-1)
-        loss_q = (q - target.unsqueeze(0)).pow(2).mean(dim=1).sum()
-        self.high_opt.zero_grad(set_to_none=True)
-        loss_q.backward()
-        self.high_opt.step()
-        log_pi = option_log_policy(q_all.detach().min(dim=0).values, alpha)
-        loss_alpha = high_temperature_loss(self.high_log_alpha, log_pi, self.high_target_entropy)
-        if self.haar.high_learn_temperature:
-            self.high_alpha_opt.zero_grad(set_to_none=True)
-            loss_alpha.backward()
-            self.high_alpha_opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.high_q_target.parameters()), list(self.high_q.parameters()), self.cfg.tau)
-            k = self.num_options
-            stored = nn.functional.one_hot(option, k).float().mean(0)
-            greedy = nn.functional.one_hot(log_pi.argmax(-1), k).float().mean(0)
-            entropy = -(log_pi.exp() * log_pi).sum(-1).mean()
-        info = {f"haar/option/{name}": stored[i] for i, name in enumerate(self.option_names)}
-        info.update({f"haar/greedy/{name}": greedy[i] for i, name in enumerate(self.option_names)})
-        info.update({"loss/high_q": loss_q.detach(), "loss/high_alpha": loss_alpha.detach(),
-                     "haar/high_alpha": alpha, "haar/high_entropy": entropy, "haar/high_q": q.detach().mean()})
-        return info
-
-    # -- evaluation and export --------------------------------------------------------------------------
-    def eval_policy(self) -> HierarchicalPolicy:
-        return HierarchicalPolicy(self)
-
-    def policy_card(self) -> dict:
-        return _policy_card(self.haar, self.option_names)
-
-    # -- persistence ------------------------------------------------------------------------------------
-    def modules(self) -> dict[str, nn.Module | torch.optim.Optimizer]:
-        return {**super().modules(), "high_q": self.high_q, "high_q_target": self.high_q_target,
-                "high_opt": self.high_opt, "high_alpha_opt": self.high_alpha_opt}
-
-    def state_dict(self) -> dict:
-        state = super().state_dict()
-        state["high_log_alpha"] = self.high_log_alpha.detach().clone()
-        empty = torch.empty(0)
-        state["haar_options"] = self.options.cpu().clone() if self.options is not None else empty.long()
-        state["haar_countdown"] = self.countdown.cpu().clone() if self.countdown is not None else empty.long()
-        state["haar_window_obs"] = self.window_obs.cpu().clone() if self.window_obs is not None else empty
-        state["haar_rng"] = self.option_rng.get_state()
-        return state
-
-    def load_state_dict(self, state: dict) -> None:
-        super().load_state_dict(state)
-        with torch.no_grad():
-            self.high_log_alpha.copy_(state["high_log_alpha"])
-        if state["haar_options"].numel():
-            self.options = state["haar_options"].to(self.device).long()
-            self.countdown = state["haar_countdown"].to(self.device).long()
-            self.window_obs = state["haar_window_obs"].to(self.device).float()
-        else:
-            self.options = self.countdown = self.window_obs = None
-        self.option_rng.set_state(state["haar_rng"])
-
-
 class HierarchicalPolicy:
     """The evaluated agent: greedy option argmax_o min_heads Q_h(s, o) at episode start and every k steps,
     then the deterministic action of that option (tanh of the source's or the actor's mean). numpy in/out;
     `observe_done` (called by `evaluate` after each step) starts a new window where an episode ended."""
 
-    def __init__(self, learner: HAARLearner | _RunHierarchy):
+    def __init__(self, learner: _RunHierarchy):
         self.learner = learner
         self.options: torch.Tensor | None = None
         self.countdown: torch.Tensor | None = None
@@ -349,7 +118,7 @@ class HierarchicalPolicy:
             self.countdown[torch.as_tensor(done, device=self.countdown.device).bool()] = 0
 
 
-# ----- the stacked learner (R runs at once, cuprl.learners.grouped) ---------------------------------------------
+# ----- the learner (R seeds stacked: cuprl.learners.grouped) ------------------------------------------------
 HIGH_INIT_TAG = 13
 """derive_seed tag of a run's high-level Q initialisation on the stacked path: a generator of its own, as GroupSAC's
 INIT_TAG (9) generators draw the actor and critics inside its constructor and are not kept"""
@@ -388,12 +157,13 @@ class StackedOptionQ(nn.Module):
 
 
 class GroupHAAR(GroupSAC):
-    """HAAR (as `HAARLearner`) for stacked runs: the SAC low level of GroupSAC plus each run's discrete-SAC
-    high level (Q_h with a Polyak target, its own temperature), option windows per run and env copy.
+    """HAAR for stacked runs: the SAC low level of GroupSAC plus each run's discrete-SAC high level (Q_h with a
+    Polyak target, its own temperature), option windows per run and env copy.
 
-    Per run: its option generator (`derive_seed(seed, HAAR_TAG)`, as the one-run learner's), the high-level
-    Q's init generator (`HIGH_INIT_TAG`), the noise generator of GroupSAC, which also draws the executed
-    source samples (`HAARLearner` draws those from the global generator). The sources are shared."""
+    Per run: its option generator (`derive_seed(seed, HAAR_TAG)`, as the one-run learner before issue #31),
+    the high-level Q's init generator (`HIGH_INIT_TAG`), the noise generator of GroupSAC, which also draws
+    the executed source samples (the one-run learner drew those from the global generator). The sources are
+    shared."""
 
     observes_steps = True
     module_names = (*GroupSAC.module_names, "high_q", "high_q_target")
@@ -426,7 +196,7 @@ class GroupHAAR(GroupSAC):
         self.options: torch.Tensor | None = None
         self.countdown: torch.Tensor | None = None
         self.window_obs: torch.Tensor | None = None
-        # on the CPU, as HAARLearner's: run r's option draws are those of the seed trained alone
+        # on the CPU, as the one-run learner's were: run r's option draws are those of the seed trained alone
         self.option_generators = [torch.Generator().manual_seed(derive_seed(s, HAAR_TAG)) for s in self.seeds]
 
     @property
@@ -462,7 +232,7 @@ class GroupHAAR(GroupSAC):
     def choose_options(self, obs: torch.Tensor, draw: torch.Tensor | None = None) -> torch.Tensor:
         """(R, N) draws from pi_h(.|s) = softmax(min_heads Q_h(s, .) / alpha_h) by inverse CDF, one uniform per
         env copy from run r's option generator, for the runs in `draw` (R,) bool only (default all): a run
-        draws exactly when the seed alone would (HAARLearner draws only when one of its windows ends), so its
+        draws exactly when the seed alone would (one draw per env copy, only when one of its windows ends), so its
         stream never depends on the other runs. Rows of runs not drawing hold option 0 (to be discarded)."""
         probs = option_log_policy(self.high_q(obs).min(dim=1).values, self.high_alpha).exp()
         n = obs.shape[1]
@@ -496,7 +266,7 @@ class GroupHAAR(GroupSAC):
     @torch.no_grad()
     def observe_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, new_obs: torch.Tensor,
                      done: torch.Tensor, policy_acted: bool) -> dict[str, torch.Tensor]:
-        """`HAARLearner.observe_step` for every run (R, N, ...): store (active option, window ends after this
+        """For every run at once (R, N, ...): store (active option, window ends after this
         step, window-start obs); start new windows (a fresh option drawn at new_obs) where k steps have run or
         the episode ended. Warm-up steps are stored as the low level's (docs/baselines.md, HAAR deviation 5)."""
         self._ensure_windows(obs)
@@ -548,7 +318,7 @@ class GroupHAAR(GroupSAC):
         return {**batch, "reward": reward, "low_weight": weight, "r_aux": r_aux}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """`HAARLearner.update` for every run: the low level's SAC update on the auxiliary reward, then the
+        """For every run: the low level's SAC update on the auxiliary reward, then the
         high level's step. Detached (R,) tensors, entry r = run r's value."""
         low = self.low_level_batch(batch)
         info = super().update(low)  # critic (weighted), actor + temperature, target critics
@@ -606,7 +376,7 @@ class GroupHAAR(GroupSAC):
 
     # -- per-run state ------------------------------------------------------------------------------------
     def collection_state(self, run: int) -> dict[str, Any]:
-        """Run `run`'s option windows, (N, ...) each (empty before its first step), as HAARLearner saves."""
+        """Run `run`'s option windows, (N, ...) each (empty before its first step) (the one-run learner's keys)."""
         empty = torch.empty(0)
         if self.options is None:
             return {"haar_options": empty.long(), "haar_countdown": empty.long(), "haar_window_obs": empty}
@@ -635,12 +405,7 @@ class _RunHierarchy:
         self.sources, self.haar, self.device = learner.sources, learner.haar, learner.device
 
 
-def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> HAARLearner:
-    """The registry's factory (cuprl.registry)."""
-    return HAARLearner(obs_dim, act_dim, cfg.sac, cfg.haar, sources, cfg.device, seed=cfg.seed)
-
-
-def build_stacked(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
+def build(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
                   sources: list[SourcePolicy]) -> GroupHAAR:
     """The registry's stacked factory (cuprl.registry's `stacked`): the runs of `seeds` in one GroupHAAR."""
     return GroupHAAR(seeds, obs_dim, act_dim, cfg.sac, cfg.haar, sources, cfg.device)
@@ -672,12 +437,10 @@ def _validate(cfg: HAARConfig) -> None:
 
 __all__ = [
     "GroupHAAR",
-    "HAARLearner",
     "HierarchicalPolicy",
-    "OptionQ",
     "StackedOptionQ",
     "auxiliary_reward",
-    "build_stacked",
+    "build",
     "high_level_target",
     "high_temperature_loss",
     "option_log_policy",

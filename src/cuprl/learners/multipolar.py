@@ -5,10 +5,10 @@ Equations, the aggregation modes (`MultipolarConfig.aggregation`) and every devi
 and the authors' code: docs/baselines.md, "MULTIPOLAR". The exported policy needs its sources at act
 time (`load_multipolar_policy`).
 
-Two learners: `MultipolarLearner` (one run per process, the old one-run trainer's) and `GroupMultipolar` (the runs of
-several seeds stacked along a leading run axis, `cuprl.learners.grouped`, driven by
-`cuprl.training.group.GroupTrainer`; the registry's `stacked` factory `build_stacked`). Both evaluate the same
-pure functions (`aggregate`, SAC's losses); the stacked one exports each run as a plain `MultipolarActor`.
+The learner is `GroupMultipolar`: the runs of several seeds stacked along a leading run axis
+(`cuprl.learners.grouped`, driven by `cuprl.training.group.GroupTrainer`; `--seed N` is the group of one). It
+evaluates the pure functions below (`aggregate`) and SAC's losses, and exports each run as a plain
+`MultipolarActor`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from cuprl.config import MultipolarConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.grouped import GroupSAC
-from cuprl.learners.sac import SACLearner
 from cuprl.policies.export import policy_paths, read_card, read_verified_tensors
 from cuprl.policies.networks import mlp, sample_tanh_gaussian
 from cuprl.policies.stacked import _run_forward, _stack, stacked_randn
@@ -145,96 +144,7 @@ class MultipolarActor(nn.Module):
         return sample_tanh_gaussian(mean, log_std, generator)[0]
 
 
-# ----- the learner -------------------------------------------------------------------------------
-class MultipolarLearner(SACLearner):
-    """SAC whose actor is a `MultipolarActor`; the critics, temperature and targets are SAC's own."""
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        sac_cfg: SACConfig,
-        mp_cfg: MultipolarConfig,
-        sources: list[SourcePolicy],
-        device: str | torch.device = "cpu",
-        source_specs: list[str] | tuple[str, ...] = (),
-    ):
-        super().__init__(obs_dim, act_dim, sac_cfg, device)
-        self.mp, self.sources = mp_cfg, list(sources)
-        self.actor = MultipolarActor(
-            obs_dim, act_dim, self.sources, sac_cfg.hidden, mp_cfg.aggregation, mp_cfg.action_clip,
-            sac_cfg.log_std_min, sac_cfg.log_std_max,
-        ).to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac_cfg.actor_lr)
-        # Specs let `cuprl eval` rebuild the sources; they are only known when the sources came from them.
-        self.source_specs = list(source_specs) if len(source_specs) == len(self.sources) else None
-
-    # Source actions enter the buffer with each transition, at s and at s'.
-    def extra_fields(self) -> dict[str, tuple[int, ...]]:
-        shape = (len(self.sources), self.act_dim)
-        return {"source_mean": shape, "next_source_mean": shape}
-
-    @torch.no_grad()
-    def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {"source_mean": source_means(self.sources, obs)}
-
-    @torch.no_grad()
-    def observe_step(
-        self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        next_obs: torch.Tensor,
-        new_obs: torch.Tensor,
-        done: torch.Tensor,
-        policy_acted: bool,
-    ) -> dict[str, torch.Tensor]:
-        """The sources' actions at s' too: the critic's target samples the policy there."""
-        return {"next_source_mean": source_means(self.sources, next_obs)}
-
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, deterministic: bool = False, source_mean: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """`source_mean` (N, K, A): the sources' means at `obs` when the caller has them (None: queried)."""
-        return self.actor.act(obs, deterministic, source_mean=source_mean)
-
-    def behaviour_action(self, obs, extras, rng):
-        """The policy's sample, from this step's `source_outputs` (the sources are not queried twice)."""
-        return self.act(obs, source_mean=extras["source_mean"])
-
-    # SAC's steps, with the source actions of the batch passed to the actor.
-    def sample_policy(self, batch: dict[str, torch.Tensor], key: str):
-        sources = batch["next_source_mean" if key == "next_obs" else "source_mean"]
-        return self.actor.sample(batch[key], sources)
-
-    @torch.no_grad()
-    def actor_info(self, batch, mean, log_std):
-        """W per source (mean over action dims) and |pre-step mean - aggregate with the updated W|."""
-        base = aggregate(batch["source_mean"], self.actor.W, self.mp.aggregation, self.mp.action_clip)
-        w = self.actor.W.detach().mean(dim=1)
-        info = {"multipolar/residual_abs": (mean - base).abs().mean()}
-        info.update({f"multipolar/w/{s.name}": w[i] for i, s in enumerate(self.sources)})
-        return info
-
-    def policy_card(self) -> dict:
-        return {
-            "kind": KIND,
-            "aggregation": self.mp.aggregation,
-            "action_clip": self.mp.action_clip,
-            "source_names": [s.name for s in self.sources],
-            "source_specs": self.source_specs,
-            "source_mean_limit": getattr(self.sources[0], "mean_limit", None),
-            "note": "acts through its source policies: load with cuprl.learners.multipolar.load_multipolar_policy",
-        }
-
-
-def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> MultipolarLearner:
-    """The registry's factory (cuprl.registry); the specs let `cuprl eval` rebuild the sources."""
-    return MultipolarLearner(obs_dim, act_dim, cfg.sac, cfg.multipolar, sources, cfg.device,
-                             source_specs=cfg.source_specs())
-
-
-# ----- the stacked learner (cuprl.learners.grouped) ----------------------------------------------
+# ----- the learner (R seeds stacked: cuprl.learners.grouped) ------------------------------------------------
 class StackedMultipolarActor(nn.Module):
     """R `MultipolarActor`s stacked along a leading run axis: W (R, K, A) and the residual / log-std trunk
     as stacked layers. obs (R, B, D) and the sources' pre-tanh means (R, B, K, A) -> mean, log_std (R, B, A).
@@ -287,7 +197,7 @@ class StackedMultipolarActor(nn.Module):
 
 
 class GroupMultipolar(GroupSAC):
-    """`MultipolarLearner` for stacked runs: SAC's critics, temperature and targets (GroupSAC), with a
+    """MULTIPOLAR for stacked runs: SAC's critics, temperature and targets (GroupSAC), with a
     `StackedMultipolarActor`; the sources are shared by every run and queried run by run.
 
     Run r's trunk is initialised from its own generator (derive_seed(seed, INIT_TAG)); its critics are
@@ -342,7 +252,7 @@ class GroupMultipolar(GroupSAC):
         return self.act(obs, source_mean=extras["source_mean"])
 
     def export_actor(self, run: int) -> MultipolarActor:
-        """Run `run`'s policy as the one-run learner exports it: a `MultipolarActor` with the learner's sources."""
+        """Run `run`'s policy as it is exported: a plain `MultipolarActor` with the learner's sources."""
         return self.actor.run_actor(run, self.sources)
 
     def policy_card(self) -> dict:
@@ -365,7 +275,7 @@ class GroupMultipolar(GroupSAC):
     @torch.no_grad()
     def actor_info(self, batch, mean, log_std) -> dict[str, torch.Tensor]:
         """Per run (R,): W per source (mean over action dims) and |pre-step mean - aggregate with the updated W|
-        (`MultipolarLearner.actor_info`; means over each run's own batch only)."""
+        (means over each run's own batch only)."""
         base = self.actor.aggregate(batch["source_mean"])
         w = self.actor.W.detach().mean(dim=2)  # (R, K)
         info = {"multipolar/residual_abs": (mean - base).abs().mean(dim=(1, 2))}
@@ -373,7 +283,7 @@ class GroupMultipolar(GroupSAC):
         return info
 
 
-def build_stacked(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
+def build(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
                   sources: list[SourcePolicy]) -> GroupMultipolar:
     """The registry's stacked factory (cuprl.registry, `build`'s stacked twin)."""
     return GroupMultipolar(seeds, obs_dim, act_dim, cfg.sac, cfg.multipolar, sources, cfg.device,
@@ -423,6 +333,6 @@ def load_multipolar_policy(
     return actor.eval().to(device), card
 
 
-__all__ = ["GroupMultipolar", "MultipolarActor", "MultipolarLearner", "StackedMultipolarActor", "aggregate",
-           "build_stacked", "load_multipolar_policy", "source_means", "stacked_source_means"]
+__all__ = ["GroupMultipolar", "MultipolarActor", "StackedMultipolarActor", "aggregate",
+           "build", "load_multipolar_policy", "source_means", "stacked_source_means"]
 

@@ -2,10 +2,10 @@
 network (Q_Omega, termination beta) picks which source the target policy imitates; the actor loss gains
 f(t) * KL(pi_o || pi) with a decaying f. The exported policy is the plain target actor.
 
-`PTFLearner` is one run on `SACLearner` (the one-run `Trainer`); `GroupPTF` is the same method for R seeds
-stacked on `GroupSAC` (cuprl.learners.grouped, the group trainer): the option network too has the run axis
-first, every run keeps its own option generator and active options, and every loss is one per run. The pure
-functions below take an optional leading run axis.
+The learner is `GroupPTF`, for R seeds stacked on `GroupSAC` (cuprl.learners.grouped, the group trainer;
+`--seed N` is the group of one): the option network too has the run axis first, every run keeps its own
+option generator and active options, and every loss is one per run. The pure functions below take an
+optional leading run axis.
 
 Equations, defaults and every deviation from the paper and the authors' code (deviation numbers below
 refer to it): docs/baselines.md, "PTF".
@@ -25,7 +25,6 @@ from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.cup import gaussian_kl
 from cuprl.learners.grouped import GroupSAC
-from cuprl.learners.sac import SACLearner
 from cuprl.policies.stacked import StackedLinear, _stack
 from cuprl.sources.base import SourcePolicy
 
@@ -112,235 +111,7 @@ def imitation_weight(env_step: int, c1: float, c3: float) -> float:
     return c1 * (0.5 + 0.5 * math.tanh(3.0 - c3 * env_step))
 
 
-class OptionNetwork(nn.Module):
-    """Q_Omega(s, .) and beta(s, .) for K options on one ReLU6 trunk (the authors' layout and init)."""
-
-    def __init__(self, obs_dim: int, num_options: int, hidden: tuple[int, ...] = (20,)):
-        super().__init__()
-        layers: list[nn.Module] = []
-        d = obs_dim
-        for h in hidden:
-            layers += [nn.Linear(d, h), nn.ReLU6()]
-            d = h
-        self.trunk = nn.Sequential(*layers)
-        self.q_head = nn.Linear(d, num_options)
-        self.beta_head = nn.Linear(d, num_options)
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.normal_(m.weight, 0.0, 0.01)
-                nn.init.zeros_(m.bias)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(Q (B, K), beta (B, K) in (0, 1))."""
-        h = self.trunk(obs)
-        return self.q_head(h), torch.sigmoid(self.beta_head(h))
-
-
-def _clip_per_tensor(params, max_norm: float) -> None:
-    """tf.clip_by_norm on each gradient tensor separately, as the authors' code does."""
-    for p in params:
-        if p.grad is not None:
-            norm = p.grad.norm()
-            if norm > max_norm:
-                p.grad.mul_(max_norm / norm)
-
-
-# ----- the learner -------------------------------------------------------------------------------
-class PTFLearner(SACLearner):
-    """SAC plus PTF's option network; the actor loss gains the decaying imitation of the active source."""
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        sac_cfg: SACConfig,
-        ptf_cfg: PTFConfig,
-        sources: list[SourcePolicy],
-        device: str | torch.device = "cpu",
-        seed: int = 0,
-    ):
-        super().__init__(obs_dim, act_dim, sac_cfg, device)
-        if not sources:
-            raise CuprlError("PTF needs at least one source policy (--sources)")
-        _validate(ptf_cfg)
-        self.ptf, self.sources = ptf_cfg, list(sources)
-        self.option_names = [s.name for s in self.sources]
-        k = len(self.sources)
-        self.option_net = OptionNetwork(obs_dim, k, tuple(ptf_cfg.option_hidden)).to(self.device)
-        self.option_target = copy.deepcopy(self.option_net).requires_grad_(False)
-        self.option_q_opt = torch.optim.Adam(self.option_net.parameters(), lr=ptf_cfg.option_lr)
-        self.option_beta_opt = torch.optim.Adam(self.option_net.parameters(), lr=ptf_cfg.termination_lr)
-        self.option_updates = 0
-        self.options: torch.Tensor | None = None  # the active option of each env copy (chosen lazily)
-        self.option_rng = torch.Generator()
-        self.option_rng.manual_seed(derive_seed(seed, PTF_TAG))
-
-    # -- collection: the buffer keeps each source's distribution and the active option ------------
-    def extra_fields(self) -> dict[str, tuple[int, ...]]:
-        k, a = len(self.sources), self.act_dim
-        return {"source_mean": (k, a), "source_log_std": (k, a), "option": ()}
-
-    @torch.no_grad()
-    def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        outs = [s.distribution(obs) for s in self.sources]
-        return {
-            "source_mean": torch.stack([m for m, _ in outs], dim=1),
-            "source_log_std": torch.stack([ls for _, ls in outs], dim=1),
-        }
-
-    def epsilon(self) -> float:
-        return option_epsilon(self.env_step, self.ptf)
-
-    @torch.no_grad()
-    def choose_options(self, obs: torch.Tensor) -> torch.Tensor:
-        """Epsilon-greedy over Q_Omega(s, .), one option per row (both random draws always taken, so the
-        generator advances the same way whatever the values)."""
-        n = obs.shape[0]
-        q, _ = self.option_net(obs)
-        explore = torch.rand(n, generator=self.option_rng) < self.epsilon()
-        random = torch.randint(len(self.sources), (n,), generator=self.option_rng)
-        return torch.where(explore.to(q.device), random.to(q.device), q.argmax(dim=-1))
-
-    @torch.no_grad()
-    def observe_step(
-        self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        next_obs: torch.Tensor,
-        new_obs: torch.Tensor,
-        done: torch.Tensor,
-        policy_acted: bool,
-    ) -> dict[str, torch.Tensor]:
-        """Store the option that was active for this transition, then terminate it at s' with probability
-        beta(s', o) (or when the episode ended) and choose a new one epsilon-greedily where it did."""
-        if self.options is None or self.options.shape[0] != obs.shape[0]:
-            self.options = self.choose_options(obs)  # the first episodes' initial options
-        active = self.options
-        _, beta = self.option_net(next_obs)
-        beta_active = beta.gather(1, active.unsqueeze(1)).squeeze(1)
-        terminate = torch.rand(obs.shape[0], generator=self.option_rng).to(beta.device) < beta_active
-        fresh = self.choose_options(new_obs)  # new_obs is the reset obs where done, else s'
-        self.options = torch.where(done.to(beta.device).bool() | terminate, fresh, active)
-        return {"option": active.float()}
-
-    # -- the imitation term in the actor loss --------------------------------------------------------
-    def imitated_option(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        if self.ptf.imitation_option == "greedy":
-            with torch.no_grad():
-                return self.option_net(batch["obs"])[0].argmax(dim=-1)
-        return batch["option"].long()
-
-    def actor_regularizer(
-        self, batch: dict[str, torch.Tensor], mean: torch.Tensor, log_std: torch.Tensor
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """f(t) * KL(pi_o || pi) at the batch states, o the imitated option (stored or greedy)."""
-        option = self.imitated_option(batch)
-        rows = torch.arange(option.shape[0], device=option.device)
-        src_mean, src_log_std = batch["source_mean"][rows, option], batch["source_log_std"][rows, option]
-        kl = gaussian_kl(src_mean, src_log_std, mean, log_std)  # KL(pi_o || pi): the gradient of H(pi_o, pi)
-        weight = imitation_weight(self.env_step, self.ptf.c1, self.ptf.c3)
-        info = {"ptf/kl": kl.detach().mean(), "ptf/imitation_weight": torch.tensor(weight)}
-        return weight * kl.mean(), info
-
-    # -- the option network --------------------------------------------------------------------------
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        info = super().update(batch)
-        info.update(self.option_step(batch))
-        return info
-
-    def option_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Termination step, then intra-option Q step, on the first option_batch_size rows; from option_start."""
-        k = len(self.sources)
-        stored = nn.functional.one_hot(batch["option"].long(), k).float().mean(0)
-        info = {f"ptf/option/{name}": stored[i] for i, name in enumerate(self.option_names)}
-        info["ptf/epsilon"] = torch.tensor(self.epsilon())
-        zero = torch.zeros((), device=self.device)
-        if self.env_step < self.ptf.option_start:  # the same keys every update, so interval means stay fair
-            info.update({f"ptf/greedy/{name}": zero for name in self.option_names})
-            info.update({"loss/option_q": zero, "loss/termination": zero, "ptf/beta": zero, "ptf/consistent": zero,
-                         "ptf/option_active": zero})
-            return info
-        n = min(self.ptf.option_batch_size, batch["obs"].shape[0])
-        b = {key: v[:n] for key, v in batch.items()}
-        option = b["option"].long()
-        not_done = 1.0 - b["terminated"]
-        if self.option_updates % self.ptf.target_update_every == 0:
-            self.option_target.load_state_dict(self.option_net.state_dict())
-
-        # termination: beta(s', o) * (Q(s', o) - max_o' Q(s', o') + xi), advantage detached
-        q_next, beta_next = self.option_net(b["next_obs"])
-        q_next = q_next.detach()
-        beta_active = beta_next.gather(1, option.unsqueeze(1)).squeeze(1)
-        q_active = q_next.gather(1, option.unsqueeze(1)).squeeze(1)
-        xi = adaptive_xi(q_next) if self.ptf.xi is None else self.ptf.xi
-        loss_beta = termination_loss(beta_active, q_active, q_next.max(dim=-1).values, xi, not_done)
-        self.option_beta_opt.zero_grad(set_to_none=True)
-        loss_beta.backward()
-        _clip_per_tensor(self.option_net.parameters(), self.ptf.grad_clip)
-        self.option_beta_opt.step()
-
-        # intra-option Q-learning on every option consistent with the executed action
-        with torch.no_grad():
-            q_next_online, beta_next = self.option_net(b["next_obs"])
-            q_next_target, _ = self.option_target(b["next_obs"])
-            target = intra_option_target(
-                b["reward"], b["terminated"], q_next_target, beta_next, self.cfg.gamma,
-                q_next_online if self.ptf.double_q else None,
-            )
-            mask = consistent_options(b["action"], b["source_mean"], b["source_log_std"], option)
-        q, _ = self.option_net(b["obs"])
-        loss_q = option_q_loss(q, target, mask)
-        self.option_q_opt.zero_grad(set_to_none=True)
-        loss_q.backward()
-        _clip_per_tensor(self.option_net.parameters(), self.ptf.grad_clip)
-        self.option_q_opt.step()
-        self.option_updates += 1
-
-        with torch.no_grad():
-            greedy = nn.functional.one_hot(q.argmax(dim=-1), k).float().mean(0)
-        info.update({f"ptf/greedy/{name}": greedy[i] for i, name in enumerate(self.option_names)})
-        info.update({
-            "loss/option_q": loss_q.detach(),
-            "loss/termination": loss_beta.detach(),
-            "ptf/beta": beta_active.detach().mean(),
-            "ptf/consistent": mask.sum(-1).mean(),
-            "ptf/option_active": torch.ones((), device=self.device),
-        })
-        return info
-
-    # -- persistence -----------------------------------------------------------------------------------
-    def modules(self) -> dict[str, nn.Module | torch.optim.Optimizer]:
-        return {
-            **super().modules(),
-            "option_net": self.option_net,
-            "option_target": self.option_target,
-            "option_q_opt": self.option_q_opt,
-            "option_beta_opt": self.option_beta_opt,
-        }
-
-    def state_dict(self) -> dict:
-        state = super().state_dict()
-        state["ptf_options"] = (
-            self.options.detach().cpu().clone() if self.options is not None else torch.empty(0, dtype=torch.long)
-        )
-        state["ptf_rng"] = self.option_rng.get_state()
-        state["option_updates"] = self.option_updates
-        return state
-
-    def load_state_dict(self, state: dict) -> None:
-        super().load_state_dict(state)
-        options = state["ptf_options"]
-        self.options = options.to(self.device).long() if options.numel() else None
-        self.option_rng.set_state(state["ptf_rng"])
-        self.option_updates = int(state["option_updates"])
-
-
-def build(cfg: TrainConfig, obs_dim: int, act_dim: int, sources: list[SourcePolicy]) -> PTFLearner:
-    """The registry's factory (cuprl.registry)."""
-    return PTFLearner(obs_dim, act_dim, cfg.sac, cfg.ptf, sources, cfg.device, seed=cfg.seed)
-
-
-# ----- the stacked learner (R seeds at once: cuprl.learners.grouped) ---------------------------------------
+# ----- the learner (R seeds stacked: cuprl.learners.grouped) ------------------------------------------------
 class StackedOptionNetwork(nn.Module):
     """R runs' `OptionNetwork`s stacked along a leading run axis: obs (R, B, D) -> (Q (R, B, K), beta (R, B, K)).
     The authors' layout (ReLU6 trunk, two heads) and init (N(0, 0.01) weights, zero biases), run r's slice
@@ -383,16 +154,16 @@ def _clip_per_run(params: list[torch.Tensor], max_norm: float) -> None:
 
 
 class GroupPTF(GroupSAC):
-    """PTF (as `PTFLearner`) for stacked runs: the option network, its target copy, both option optimisers,
+    """PTF for stacked runs: the option network, its target copy, both option optimisers,
     the option generator and the active options of the env copies are per run; the sources are shared.
 
     Run r's random draws come from its own generators only: SAC's noise (`generators`, grouped.NOISE_TAG)
-    and the option choice (`option_rngs`, seeded derive_seed(seed, PTF_TAG) as `PTFLearner.option_rng`, CPU,
-    drawn in `PTFLearner`'s order); its option network is initialised from derive_seed(seed, PTF_INIT_TAG)."""
+    and the option choice (`option_rngs`, seeded derive_seed(seed, PTF_TAG) as the one-run learner's, CPU,
+    drawn in the one-run learner's order); its option network is initialised from derive_seed(seed, PTF_INIT_TAG)."""
 
     observes_steps = True
     module_names = (*GroupSAC.module_names, "option_net", "option_target")
-    optimizer_names = (*GroupSAC.optimizer_names, "option_q_opt", "option_beta_opt")  # PTFLearner's names
+    optimizer_names = (*GroupSAC.optimizer_names, "option_q_opt", "option_beta_opt")  # names in optimizer_lrs
     generator_names = {**GroupSAC.generator_names, "ptf_rng": "option_rngs"}
 
     def __init__(self, seeds: list[int], obs_dim: int, act_dim: int, sac_cfg: SACConfig, ptf_cfg: PTFConfig,
@@ -440,7 +211,7 @@ class GroupPTF(GroupSAC):
     @torch.no_grad()
     def choose_options(self, obs: torch.Tensor) -> torch.Tensor:
         """Epsilon-greedy over Q_Omega(s, .) per run, (R, N) for obs (R, N, D): each run draws from its own
-        generator what `PTFLearner.choose_options` draws (both draws always, so each generator advances the
+        generator one uniform and one option index per env copy (both draws always, so each generator advances the
         same way whatever the values and whatever the other runs do)."""
         n, k = obs.shape[1], len(self.sources)
         q, _ = self.option_net(obs)
@@ -451,7 +222,7 @@ class GroupPTF(GroupSAC):
     @torch.no_grad()
     def observe_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, new_obs: torch.Tensor,
                      done: torch.Tensor, policy_acted: bool) -> dict[str, torch.Tensor]:
-        """`PTFLearner.observe_step` for every run at once (all (R, N, ...)): store the active option, terminate
+        """For every run at once (all (R, N, ...)): store the active option, terminate
         it at s' with probability beta(s', o) (or at an episode's end) and choose anew epsilon-greedily there."""
         if self.options is None or self.options.shape[1] != obs.shape[1]:
             self.options = self.choose_options(obs)  # the first episodes' initial options
@@ -478,7 +249,7 @@ class GroupPTF(GroupSAC):
         return self.stored_options(batch)
 
     def actor_regularizer(self, batch, mean, log_std) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """f(t) * KL(pi_o || pi) per run, (R,), o the imitated option (`PTFLearner.actor_regularizer`)."""
+        """f(t) * KL(pi_o || pi) per run, (R,), o the imitated option."""
         option = self.imitated_option(batch)
         index = option[..., None, None].expand(*option.shape, 1, self.act_dim)
         src_mean = batch["source_mean"].gather(-2, index).squeeze(-2)
@@ -496,7 +267,7 @@ class GroupPTF(GroupSAC):
         return info
 
     def option_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """`PTFLearner.option_step` for every run: termination step, then intra-option Q step, on the first
+        """For every run: termination step, then intra-option Q step, on the first
         option_batch_size rows of each run's batch, from option_start; every logged value (R,)."""
         k = len(self.sources)
         stored = nn.functional.one_hot(self.stored_options(batch), k).float().mean(dim=1)
@@ -560,7 +331,7 @@ class GroupPTF(GroupSAC):
 
     # -- per-run state -----------------------------------------------------------------------------
     def collection_state(self, run: int) -> dict[str, Any]:
-        """Run `run`'s active options, (N,) (empty before its first step), under `PTFLearner`'s key."""
+        """Run `run`'s active options, (N,) (empty before its first step), under the one-run learner's key."""
         options = self.options[run].detach().cpu().clone() if self.options is not None \
             else torch.empty(0, dtype=torch.long)
         return {"ptf_options": options}
@@ -587,7 +358,7 @@ class GroupPTF(GroupSAC):
         self.option_updates = counts.pop()
 
 
-def build_stacked(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
+def build(cfg: TrainConfig, seeds: list[int], obs_dim: int, act_dim: int,
                   sources: list[SourcePolicy]) -> GroupPTF:
     """The registry's stacked factory (cuprl.registry): `build` for the runs of `seeds`."""
     return GroupPTF(seeds, obs_dim, act_dim, cfg.sac, cfg.ptf, sources, cfg.device)
@@ -611,11 +382,9 @@ def _validate(cfg: PTFConfig) -> None:
 
 __all__ = [
     "GroupPTF",
-    "OptionNetwork",
-    "PTFLearner",
     "StackedOptionNetwork",
     "adaptive_xi",
-    "build_stacked",
+    "build",
     "consistent_options",
     "imitation_weight",
     "intra_option_target",
