@@ -199,7 +199,7 @@ class MAMBAConfig:
 
 @dataclass
 class TrainConfig:
-    """One training run of SAC or CUP on one task."""
+    """One training run of any method (`algo`) on one task."""
 
     task: str = "push-wall-v3"
     """Meta-World v3 task name (push-wall-v3) or any Gymnasium id with a Box action space"""

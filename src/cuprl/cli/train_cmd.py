@@ -29,7 +29,7 @@ Examples:
 other option overrides it. The run directory gets config.json, metrics.csv, tb/, checkpoints/ and
 the exported policy.safetensors + policy.json.
 
---seeds 0,1,2,3,4,5 trains those seeds of SAC or CUP in one process, their networks stacked (one batched
+--seeds 0,1,2,3,4,5 trains those seeds of any off-policy method in one process, their networks stacked (one batched
 matrix product per layer, one optimiser step for all): each run is written to RUN_DIR/s<seed> (default
 RUN_DIR runs/TASK-ALGO) exactly as `--seed N` alone would write it, and each can be resumed, evaluated and
 reported on its own. `--seeds ... --resume` continues such a group.
