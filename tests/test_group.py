@@ -13,6 +13,7 @@ import dataclasses
 
 import pytest
 import torch
+from run_checks import checkpoint_without_clock, file_bytes
 
 from cuprl.cli.train_cmd import split_seeds
 from cuprl.config import CUPConfig, SACConfig, TrainConfig
@@ -30,34 +31,6 @@ def _cfg(root, algo="cup", **kw) -> TrainConfig:
                        sac=SACConfig(hidden=(16, 16), batch_size=32, precision="fp32"),
                        cup=CUPConfig(kl_start=300, score_precision="fp32", preview_every=10))
     return dataclasses.replace(base, **kw)
-
-
-def _bytes(path) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def _checkpoint_without_clock(run_dir) -> list:
-    """The newest checkpoint as a flat, comparable list: every tensor's bytes, every other value, without
-    the meta's wall-clock seconds."""
-    import json
-
-    from cuprl.training.rundir import latest_checkpoint, load_checkpoint
-
-    def flat(x, path=""):
-        if isinstance(x, torch.Tensor):
-            return [(path, x.dtype, tuple(x.shape), x.cpu().numpy().tobytes())]
-        if isinstance(x, dict):
-            return [item for k in sorted(x, key=str) for item in flat(x[k], f"{path}/{k}")]
-        if isinstance(x, (list, tuple)):
-            return [item for i, v in enumerate(x) for item in flat(v, f"{path}/{i}")]
-        return [(path, x)]
-
-    state = load_checkpoint(latest_checkpoint(run_dir))
-    meta = json.loads(state.pop("meta_json"))
-    for clock in ("elapsed", "train_time"):
-        meta.pop(clock)
-    return flat(state) + flat(meta, "meta")
 
 
 @pytest.fixture(scope="module")
@@ -78,10 +51,10 @@ def test_a_run_in_a_group_equals_the_seed_alone(group_of_three, tmp_path, algo):
     alone = tmp_path / "alone"
     train(_cfg(alone, algo, seed=1))
     assert reproducible_metrics(grouped / "s1") == reproducible_metrics(alone)  # every logged value, every evaluation
-    assert _bytes(grouped / "s1" / "policy.safetensors") == _bytes(alone / "policy.safetensors")
+    assert file_bytes(grouped / "s1" / "policy.safetensors") == file_bytes(alone / "policy.safetensors")
     # and so is everything the checkpoint saves, the global RNG state included (the stacked path never draws
     # from it; each run saves its own seed's state), all but the wall-clock counters
-    assert _checkpoint_without_clock(grouped / "s1") == _checkpoint_without_clock(alone)
+    assert checkpoint_without_clock(grouped / "s1") == checkpoint_without_clock(alone)
     # the runs do differ (their own seeds)
     assert reproducible_metrics(grouped / "s0") != reproducible_metrics(grouped / "s1")
 

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_group import _checkpoint_without_clock
+from run_checks import checkpoint_without_clock, file_bytes
 
 from cuprl.config import HAARConfig, SACConfig, TrainConfig
 from cuprl.learners.haar import GroupHAAR
@@ -290,11 +290,6 @@ def _cfg(root, **kw) -> TrainConfig:
     return dataclasses.replace(base, **kw)
 
 
-def _bytes(path) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
 @pytest.fixture(scope="module")
 def group_of_two(tmp_path_factory):
     root = tmp_path_factory.mktemp("haar_g2")
@@ -305,8 +300,8 @@ def group_of_two(tmp_path_factory):
 def test_a_seed_in_a_group_equals_the_seed_alone(group_of_two, tmp_path):
     train(_cfg(tmp_path, seed=1))  # `--seed 1`: the group of one
     assert reproducible_metrics(group_of_two / "s1") == reproducible_metrics(tmp_path)
-    assert _bytes(group_of_two / "s1" / "policy.safetensors") == _bytes(tmp_path / "policy.safetensors")
-    assert _checkpoint_without_clock(group_of_two / "s1") == _checkpoint_without_clock(tmp_path)
+    assert file_bytes(group_of_two / "s1" / "policy.safetensors") == file_bytes(tmp_path / "policy.safetensors")
+    assert checkpoint_without_clock(group_of_two / "s1") == checkpoint_without_clock(tmp_path)
     assert reproducible_metrics(group_of_two / "s0") != reproducible_metrics(group_of_two / "s1")
     rows = reproducible_metrics(tmp_path)
     assert [r["step"] for r in rows] == ["120", "240"] and rows[-1]["loss/high_q"] not in ("", "nan")
@@ -320,7 +315,7 @@ def test_a_stopped_group_resumes_as_if_uninterrupted(group_of_two, tmp_path):
     train_group(group_configs(_cfg(tmp_path, resume=True), [0, 1], str(tmp_path)))
     for s in ("s0", "s1"):
         assert reproducible_metrics(tmp_path / s) == reproducible_metrics(group_of_two / s)
-        assert _bytes(tmp_path / s / "policy.safetensors") == _bytes(group_of_two / s / "policy.safetensors")
+        assert file_bytes(tmp_path / s / "policy.safetensors") == file_bytes(group_of_two / s / "policy.safetensors")
 
 
 def test_the_exported_policy_loads_and_acts(group_of_two):

@@ -14,9 +14,9 @@ group of one run; `cuprl.learners.contract.OffPolicyLearner`) is checked with th
   no gradient anywhere else; the critic step changes only the critic; sources never get a gradient;
 - SAC's temperature: target entropy -|A|, and alpha falls when the policy's entropy is above it.
 
-A method still without a stacked learner gets the same checks on its one-run learner (batches (B, ...),
-state_dict / load_state_dict) until it has one. MAMBA is on-policy (no `update(batch)`; `make_learner` refuses
-it): its learner gets the same checks on its own two steps (PPO policy epochs, per-source value regression).
+Every off-policy method has one (issue #31: the one-run learners are gone). MAMBA is on-policy (no
+`update(batch)`; `make_learner` refuses it): its learner gets the same checks on its own two steps (PPO policy
+epochs, per-source value regression).
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from cuprl.sources.base import limit_source_means
 OBS_DIM, ACT_DIM, B = 4, 2, 16
 SAC_FAMILY = [a for a in ALGOS if a != "mamba"]
 STACKED = [a for a in SAC_FAMILY if method(a).grouped]
+assert STACKED == SAC_FAMILY, "every off-policy method is a stacked learner"
 """the methods whose learner is stacked (all of them once every baseline has its stacked learner)"""
-ONE_RUN = [a for a in SAC_FAMILY if not method(a).grouped]
 """the methods still on a one-run learner (this list empties as the stacked learners land)"""
 
 
@@ -298,179 +298,6 @@ def test_target_entropy_is_minus_action_dim_and_alpha_falls_above_it(algo):
     info = learner.actor_step(_batch(learner))
     assert ((-ACT_DIM < info["train/entropy"]) & (info["train/entropy"] < ACT_DIM)).all()
     assert (learner.log_alpha.detach() < before).all()
-
-
-# ----- the methods still on a one-run learner (batches (B, ...)) -------------------------------------
-def _build_one_run(algo: str, seed: int = 0, sources=None):
-    torch.manual_seed(seed)
-    learner = make_learner(_cfg(algo, seed), OBS_DIM, ACT_DIM, _sources(algo) if sources is None else sources)
-    learner.env_step = 1_000  # past every schedule's start (the trainer sets it; state_dict does not hold it)
-    return learner
-
-
-def _batch_one_run(learner, seed: int = 0) -> dict[str, torch.Tensor]:
-    """A replay batch as the trainer builds one: core fields, the learner's source outputs at s, the
-    executed action, and what observe_step stores (so the collection hooks run too)."""
-    g = torch.Generator().manual_seed(seed)
-    obs, next_obs = torch.randn(B, OBS_DIM, generator=g), torch.randn(B, OBS_DIM, generator=g)
-    torch.rand(B, ACT_DIM, generator=g)  # drawn as before (keeps the other values); the learner picks the action
-    done = torch.zeros(B, dtype=torch.bool)
-    done[-1] = True
-    batch = {"obs": obs, "next_obs": next_obs, "reward": torch.randn(B, generator=g),
-             "terminated": done.float()}
-    extras = learner.source_outputs(obs)
-    batch.update(extras)
-    batch["action"] = learner.behaviour_action(obs, extras, np.random.default_rng(seed))
-    batch.update(learner.observe_step(obs, batch["action"], next_obs, next_obs, done, True))
-    return batch
-
-
-def _nn_modules_one_run(learner) -> dict[str, nn.Module]:
-    return {k: m for k, m in learner.modules().items() if isinstance(m, nn.Module)}
-
-
-def _clear_grads_one_run(learner, sources) -> None:
-    for m in _nn_modules_one_run(learner).values():
-        for p in m.parameters():
-            p.grad = None
-    learner.log_alpha.grad = None
-    for s in sources:
-        for p in s.parameters():
-            p.grad = None
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_declared_extra_fields_are_what_the_collection_hooks_store_one_run(algo):
-    learner = _build_one_run(algo)
-    batch = _batch_one_run(learner)
-    for name, shape in learner.extra_fields().items():
-        assert name in batch, f"{algo}: extra field {name!r} is declared but no hook produces it"
-        assert tuple(batch[name].shape) == (B, *shape), (algo, name, tuple(batch[name].shape), shape)
-    core = {"obs", "next_obs", "reward", "terminated", "action"}
-    assert set(batch) == core | set(learner.extra_fields()), f"{algo}: undeclared fields {set(batch) - core}"
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_update_gives_finite_losses_and_metrics_one_run(algo):
-    learner = _build_one_run(algo)
-    batch = _batch_one_run(learner)
-    for _ in range(2):
-        info = learner.update(batch)
-    assert {"loss/critic", "loss/actor", "loss/alpha"} <= set(info)
-    bad = [k for k, v in info.items() if not torch.isfinite(torch.as_tensor(v, dtype=torch.float64)).all()]
-    assert not bad, f"{algo}: non-finite {bad}"
-    assert learner.num_updates == 2
-    if algo == "cup":
-        assert float(info["cup/active"]) == 1.0
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_state_dict_round_trip_resumes_exactly_one_run(algo):
-    a = _build_one_run(algo, seed=0)
-    a.update(_batch_one_run(a, seed=1))  # optimiser moments, option state, target nets all moved once
-    batch = _batch_one_run(a, seed=2)
-    state = copy.deepcopy(a.state_dict())
-
-    b = _build_one_run(algo, seed=99)
-    assert _changed(_params(b.actor), a.actor), "the fresh learner must start from other weights"
-    b.load_state_dict(copy.deepcopy(state))
-    b.env_step = a.env_step
-    _assert_same(b.state_dict(), state, f"{algo} loaded")
-
-    torch.manual_seed(7)
-    info_a = a.update(batch)
-    torch.manual_seed(7)
-    info_b = b.update(batch)
-    _assert_same(info_a, info_b, f"{algo} update info")
-    _assert_same(a.state_dict(), b.state_dict(), f"{algo} after update")
-
-    # collection state (PTF/HAAR active options, their generators) resumes too
-    g = torch.Generator().manual_seed(3)
-    obs, next_obs = torch.randn(B, OBS_DIM, generator=g), torch.randn(B, OBS_DIM, generator=g)
-    done = torch.zeros(B, dtype=torch.bool)
-    steps = []
-    for learner in (a, b):
-        torch.manual_seed(11)
-        extras = learner.source_outputs(obs)
-        executed = learner.behaviour_action(obs, extras, np.random.default_rng(5))
-        steps.append({**extras, "executed": executed,
-                      **learner.observe_step(obs, executed, next_obs, next_obs, done, True),
-                      "act": learner.act(obs)})
-    _assert_same(steps[0], steps[1], f"{algo} collection step")
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_actor_step_changes_only_the_actor_and_writes_no_other_gradient_one_run(algo):
-    sources = _sources(algo)
-    learner = _build_one_run(algo, sources=sources)
-    batch = _batch_one_run(learner)
-    learner.update(batch)
-    _clear_grads_one_run(learner, sources)
-    modules = _nn_modules_one_run(learner)
-    before = {k: _params(m) for k, m in modules.items()}
-    alpha_before = learner.log_alpha.detach().clone()
-    learner.actor_step(batch)
-    assert _changed(before["actor"], learner.actor)
-    assert not torch.equal(alpha_before, learner.log_alpha.detach()), "the temperature steps with the actor"
-    for k, m in modules.items():
-        if k == "actor":
-            continue
-        assert not _changed(before[k], m), f"{algo}: actor step changed {k}"
-        assert all(p.grad is None for p in m.parameters()), f"{algo}: actor loss wrote gradients into {k}"
-    assert all(p.grad is None for s in sources for p in s.parameters()), f"{algo}: a source got a gradient"
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_critic_step_changes_only_the_critic_one_run(algo):
-    sources = _sources(algo)
-    learner = _build_one_run(algo, sources=sources)
-    batch = _batch_one_run(learner)
-    learner.update(batch)
-    # HAAR's critic learns the low-level reward: its update hands critic_step the low-level batch
-    critic_batch = learner.low_level_batch(batch) if hasattr(learner, "low_level_batch") else batch
-    _clear_grads_one_run(learner, sources)
-    modules = _nn_modules_one_run(learner)
-    before = {k: _params(m) for k, m in modules.items()}
-    alpha_before = learner.log_alpha.detach().clone()
-    learner.critic_step(critic_batch)
-    assert _changed(before["critic"], learner.critic)
-    assert torch.equal(alpha_before, learner.log_alpha.detach())
-    assert learner.log_alpha.grad is None
-    for k, m in modules.items():
-        if k == "critic":
-            continue
-        assert not _changed(before[k], m), f"{algo}: critic step changed {k}"
-        assert all(p.grad is None for p in m.parameters()), f"{algo}: critic loss wrote gradients into {k}"
-    assert all(p.grad is None for s in sources for p in s.parameters()), f"{algo}: a source got a gradient"
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_whole_update_gives_no_gradient_to_targets_or_sources_one_run(algo):
-    sources = _sources(algo)
-    learner = _build_one_run(algo, sources=sources)
-    _clear_grads_one_run(learner, sources)
-    learner.update(_batch_one_run(learner))
-    for k, m in _nn_modules_one_run(learner).items():
-        if "target" in k:
-            assert all(p.grad is None for p in m.parameters()), f"{algo}: {k} got a gradient"
-    assert all(p.grad is None for s in sources for p in s.parameters()), f"{algo}: a source got a gradient"
-
-
-@pytest.mark.parametrize("algo", ONE_RUN)
-def test_target_entropy_is_minus_action_dim_and_alpha_falls_above_it_one_run(algo):
-    """SAC's default target entropy is -|A| (the authors' code; Haarnoja et al.). A near-uniform tanh-Gaussian
-    (pre-tanh N(0, 1) per dimension, entropy about 1.1 nats in 2 dims) is above -2 but below +2: the
-    temperature step must lower alpha (it would raise it for a target of +|A|)."""
-    learner = _build_one_run(algo)
-    assert learner.target_entropy == -ACT_DIM
-    last = learner.actor.net[-1]
-    with torch.no_grad():  # mean 0, log-std 0 at every state (the actor's last layer outputs zeros)
-        last.weight.zero_()
-        last.bias.zero_()
-    before = learner.log_alpha.detach().clone()
-    info = learner.actor_step(_batch_one_run(learner))
-    assert -ACT_DIM < float(info["train/entropy"]) < ACT_DIM
-    assert learner.log_alpha.detach() < before
 
 
 # ----- MAMBA (on-policy: its own two steps) ---------------------------------------------------------

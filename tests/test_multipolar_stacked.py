@@ -13,19 +13,19 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import pytest
 import torch
 from doubles import ConstSource, LinearSource
+from run_checks import checkpoint_without_clock, file_bytes
 
 from cuprl.config import MultipolarConfig, SACConfig, TrainConfig
 from cuprl.learners.multipolar import GroupMultipolar, load_multipolar_policy, source_means
 from cuprl.sources.base import RandomSource
 from cuprl.training.group import GroupTrainer, checkpoint_steps, group_configs, train_group
 from cuprl.training.loop import train
-from cuprl.training.rundir import latest_checkpoint, load_checkpoint, read_config, reproducible_metrics
+from cuprl.training.rundir import read_config, reproducible_metrics
 
 SAC = SACConfig(hidden=(16, 16), batch_size=32, precision="fp32")
 OBS, ACT = 5, 2
@@ -360,29 +360,6 @@ def _cfg(root, **kw) -> TrainConfig:
     return dataclasses.replace(base, **kw)
 
 
-def _bytes(path) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def _checkpoint_without_clock(run_dir) -> list:
-    """The newest checkpoint as a flat comparable list, without the meta's wall-clock seconds."""
-    def flat(x, path=""):
-        if isinstance(x, torch.Tensor):
-            return [(path, x.dtype, tuple(x.shape), x.cpu().numpy().tobytes())]
-        if isinstance(x, dict):
-            return [item for k in sorted(x, key=str) for item in flat(x[k], f"{path}/{k}")]
-        if isinstance(x, (list, tuple)):
-            return [item for i, v in enumerate(x) for item in flat(v, f"{path}/{i}")]
-        return [(path, x)]
-
-    state = load_checkpoint(latest_checkpoint(run_dir))
-    meta = json.loads(state.pop("meta_json"))
-    for clock in ("elapsed", "train_time"):
-        meta.pop(clock)
-    return flat(state) + flat(meta, "meta")
-
-
 @pytest.fixture(scope="module")
 def group_of_two(tmp_path_factory):
     root = tmp_path_factory.mktemp("g2")
@@ -395,8 +372,8 @@ def test_a_seed_in_a_group_equals_the_seed_alone(group_of_two, tmp_path):
     root, _ = group_of_two
     train(_cfg(tmp_path, seed=1))  # `--seed 1`: the group of one
     assert reproducible_metrics(root / "s1") == reproducible_metrics(tmp_path)
-    assert _bytes(root / "s1" / "policy.safetensors") == _bytes(tmp_path / "policy.safetensors")
-    assert _checkpoint_without_clock(root / "s1") == _checkpoint_without_clock(tmp_path)
+    assert file_bytes(root / "s1" / "policy.safetensors") == file_bytes(tmp_path / "policy.safetensors")
+    assert checkpoint_without_clock(root / "s1") == checkpoint_without_clock(tmp_path)
     assert reproducible_metrics(root / "s0") != reproducible_metrics(root / "s1")  # the seeds do differ
     assert any(k.startswith("multipolar/w/random1") for k in reproducible_metrics(tmp_path)[-1])
 
@@ -410,7 +387,8 @@ def test_a_resumed_group_equals_an_uninterrupted_one(group_of_two, tmp_path):
     for s in (0, 1):
         assert [r["at_step"] for r in read_config(tmp_path / f"s{s}")["resumes"]] == [400]  # resumed, not redone
         assert reproducible_metrics(tmp_path / f"s{s}") == reproducible_metrics(root / f"s{s}"), f"seed {s}"
-        assert _bytes(tmp_path / f"s{s}" / "policy.safetensors") == _bytes(root / f"s{s}" / "policy.safetensors")
+        policy = f"s{s}/policy.safetensors"
+        assert file_bytes(tmp_path / policy) == file_bytes(root / policy)
 
 
 def test_the_exported_policy_loads_and_acts_as_the_run(group_of_two):

@@ -21,6 +21,7 @@ import math
 
 import pytest
 import torch
+from run_checks import checkpoint_without_clock, file_bytes
 from torch import nn
 
 from cuprl.config import PTFConfig, SACConfig, TrainConfig
@@ -30,7 +31,7 @@ from cuprl.registry import method
 from cuprl.sources.base import RandomSource
 from cuprl.training.group import GroupOfOne, group_configs, train_group
 from cuprl.training.loop import train
-from cuprl.training.rundir import latest_checkpoint, load_checkpoint, reproducible_metrics
+from cuprl.training.rundir import reproducible_metrics
 
 OBS, ACT, K = 5, 2, 3
 SAC = SACConfig(hidden=(16,), batch_size=32, precision="fp32")
@@ -427,28 +428,6 @@ def _cfg(root, **kw) -> TrainConfig:
     return dataclasses.replace(base, **kw)
 
 
-def _bytes(path) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def _checkpoint_without_clock(run_dir) -> list:
-    def flat(x, path=""):
-        if isinstance(x, torch.Tensor):
-            return [(path, x.dtype, tuple(x.shape), x.cpu().numpy().tobytes())]
-        if isinstance(x, dict):
-            return [item for k in sorted(x, key=str) for item in flat(x[k], f"{path}/{k}")]
-        if isinstance(x, (list, tuple)):
-            return [item for i, v in enumerate(x) for item in flat(v, f"{path}/{i}")]
-        return [(path, x)]
-
-    state = load_checkpoint(latest_checkpoint(run_dir))
-    meta = json.loads(state.pop("meta_json"))
-    for clock in ("elapsed", "train_time"):
-        meta.pop(clock)
-    return flat(state) + flat(meta, "meta")
-
-
 @pytest.fixture(scope="module")
 def group_of_two(tmp_path_factory):
     root = tmp_path_factory.mktemp("ptf2")
@@ -469,8 +448,8 @@ def test_a_run_in_a_group_equals_the_seed_alone(group_of_two, tmp_path):
     rows = reproducible_metrics(alone)
     assert rows == reproducible_metrics(group_of_two / "s1")
     assert float(rows[-1]["ptf/option_active"]) > 0 and float(rows[-1]["loss/option_q"]) > 0
-    assert _bytes(alone / "policy.safetensors") == _bytes(group_of_two / "s1" / "policy.safetensors")
-    assert _checkpoint_without_clock(alone) == _checkpoint_without_clock(group_of_two / "s1")
+    assert file_bytes(alone / "policy.safetensors") == file_bytes(group_of_two / "s1" / "policy.safetensors")
+    assert checkpoint_without_clock(alone) == checkpoint_without_clock(group_of_two / "s1")
     assert reproducible_metrics(group_of_two / "s0") != rows
 
 
@@ -482,7 +461,7 @@ def test_a_stopped_group_resumes_exactly(group_of_two, tmp_path):
     train_group(group_configs(_cfg(split, resume=True), [0, 1], str(split)))
     for s in ("s0", "s1"):
         assert reproducible_metrics(split / s) == reproducible_metrics(group_of_two / s), s
-        assert _bytes(split / s / "policy.safetensors") == _bytes(group_of_two / s / "policy.safetensors"), s
+        assert file_bytes(split / s / "policy.safetensors") == file_bytes(group_of_two / s / "policy.safetensors"), s
 
 
 def test_the_exported_policy_loads_and_acts(group_of_two):

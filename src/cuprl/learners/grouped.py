@@ -41,6 +41,20 @@ _MODULES = ("actor", "critic", "critic_target")
 _OPTIMIZERS = ("actor_opt", "critic_opt", "alpha_opt")
 
 
+@torch.no_grad()
+def source_distributions(sources: list[SourcePolicy], obs: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Every source's pre-tanh mean and log-std at every run's observations obs (R, N, D): "source_mean" and
+    "source_log_std", (R, N, n, A) each, what CUP, PTF and HAAR store with every transition. Queried run by run:
+    a matrix product's last bits depend on its row count, and a run's stored source outputs must not depend on
+    the size of its group (18 small calls instead of 3 at 6 runs: a few percent of an iteration)."""
+    means, log_stds = [], []
+    for run_obs in obs:
+        outs = [s.distribution(run_obs) for s in sources]
+        means.append(torch.stack([m for m, _ in outs], dim=1))
+        log_stds.append(torch.stack([ls for _, ls in outs], dim=1))
+    return {"source_mean": torch.stack(means), "source_log_std": torch.stack(log_stds)}
+
+
 def random_batch(learner: GroupSAC, batch: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
     """A random (R, batch, ...) replay batch with every field the learner's update reads (its extra fields
     too), nothing terminated: what timing probes feed an update (the values do not matter, the shapes do)."""
@@ -113,7 +127,10 @@ class GroupSAC:
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         """(R, N, A) actions at obs (R, N, D): samples from each run's own generator, or tanh(mean)."""
-        mean, log_std = self.actor(obs)
+        return self.policy_action(*self.actor(obs), deterministic)
+
+    def policy_action(self, mean: torch.Tensor, log_std: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """tanh(mean), or a sample of the tanh-Gaussian with run r's noise from run r's generator, (R, N, A)."""
         if deterministic:
             return torch.tanh(mean)
         eps = stacked_randn(tuple(mean.shape[1:]), self.generators, self.device)
@@ -296,17 +313,8 @@ class GroupCUP(GroupSAC):
         n, a = len(self.sources), self.act_dim
         return {"source_mean": (n, a), "source_log_std": (n, a)}
 
-    @torch.no_grad()
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every source at every run's observations, (R, N, n, A) twice. Queried run by run: a matrix
-        product's last bits depend on its row count, and a run's stored source outputs must not depend
-        on the size of its group (18 small calls instead of 3 at 6 runs: a few percent of an iteration)."""
-        means, log_stds = [], []
-        for run_obs in obs:
-            outs = [s.distribution(run_obs) for s in self.sources]
-            means.append(torch.stack([m for m, _ in outs], dim=1))
-            log_stds.append(torch.stack([ls for _, ls in outs], dim=1))
-        return {"source_mean": torch.stack(means), "source_log_std": torch.stack(log_stds)}
+        return source_distributions(self.sources, obs)
 
     def guidance(self, obs, source_mean, source_log_std, target_mean, target_log_std,
                  noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -20,7 +20,7 @@ from torch import nn
 from cuprl.config import HAARConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
-from cuprl.learners.grouped import GroupSAC
+from cuprl.learners.grouped import GroupSAC, source_distributions
 from cuprl.learners.sac import critic_loss, soft_bellman_target
 from cuprl.policies.stacked import _run_forward, _stack, stacked_randn
 from cuprl.sources.base import SourcePolicy
@@ -217,16 +217,8 @@ class GroupHAAR(GroupSAC):
         return {"source_mean": (k, a), "source_log_std": (k, a), "option": (), "window_end": (),
                 "window_obs": (self.obs_dim,)}
 
-    @torch.no_grad()
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every source at every run's observations, (R, N, n, A) twice, queried run by run (as
-        GroupCUP.source_outputs: a matrix product's last bits depend on its row count)."""
-        means, log_stds = [], []
-        for run_obs in obs:
-            outs = [s.distribution(run_obs) for s in self.sources]
-            means.append(torch.stack([m for m, _ in outs], dim=1))
-            log_stds.append(torch.stack([ls for _, ls in outs], dim=1))
-        return {"source_mean": torch.stack(means), "source_log_std": torch.stack(log_stds)}
+        return source_distributions(self.sources, obs)  # run by run, as CUP's
 
     @torch.no_grad()
     def choose_options(self, obs: torch.Tensor, draw: torch.Tensor | None = None) -> torch.Tensor:

@@ -240,11 +240,7 @@ class GroupMultipolar(GroupSAC):
         """(R, N, A) actions at obs (R, N, D); `source_mean` (R, N, K, A) when the caller has it (None: queried)."""
         if source_mean is None:
             source_mean = stacked_source_means(self.sources, obs)
-        mean, log_std = self.actor(obs, source_mean)
-        if deterministic:
-            return torch.tanh(mean)
-        eps = stacked_randn(tuple(mean.shape[1:]), self.generators, self.device)
-        return sample_tanh_gaussian(mean, log_std, noise=eps)[0]
+        return self.policy_action(*self.actor(obs, source_mean), deterministic)
 
     def behaviour_action(self, obs: torch.Tensor, extras: dict[str, torch.Tensor],
                          rngs: list[np.random.Generator]) -> torch.Tensor:

@@ -24,7 +24,7 @@ from cuprl.config import PTFConfig, SACConfig, TrainConfig
 from cuprl.envs.pool import derive_seed
 from cuprl.errors import CuprlError
 from cuprl.learners.cup import gaussian_kl
-from cuprl.learners.grouped import GroupSAC
+from cuprl.learners.grouped import GroupSAC, source_distributions
 from cuprl.policies.stacked import StackedLinear, _stack
 from cuprl.sources.base import SourcePolicy
 
@@ -190,16 +190,8 @@ class GroupPTF(GroupSAC):
         k, a = len(self.sources), self.act_dim
         return {"source_mean": (k, a), "source_log_std": (k, a), "option": ()}
 
-    @torch.no_grad()
     def source_outputs(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every source at every run's observations, (R, N, K, A) twice, queried run by run (as
-        GroupCUP.source_outputs: a run's stored source outputs must not depend on its group's size)."""
-        means, log_stds = [], []
-        for run_obs in obs:
-            outs = [s.distribution(run_obs) for s in self.sources]
-            means.append(torch.stack([m for m, _ in outs], dim=1))
-            log_stds.append(torch.stack([ls for _, ls in outs], dim=1))
-        return {"source_mean": torch.stack(means), "source_log_std": torch.stack(log_stds)}
+        return source_distributions(self.sources, obs)  # run by run, as CUP's
 
     def epsilon(self) -> float:
         return option_epsilon(self.env_step, self.ptf)
