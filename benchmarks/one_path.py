@@ -135,15 +135,18 @@ def table(old: Path, new: Path, out: Path, algos: tuple[str, ...] = ("multipolar
                      steps)
         cr = compare("push-wall-v3", f"{algo} new", f"{algo} old", arms["new"]["return"], arms["old"]["return"],
                      steps)
-        record["methods"][algo] = {**arms, "success_comparison": cs.to_dict(), "return_comparison": cr.to_dict()}
+        returns = cr.to_dict()  # the verdict's sentence names the success curve; here it is the return
+        returns["sentence"] = returns["sentence"].replace("area under the success curve", "mean evaluation return")
+        record["methods"][algo] = {**arms, "success_comparison": cs.to_dict(), "return_comparison": returns}
+        seeds = ", ".join(s.removeprefix("s") for s in arms["new"]["seeds"])
         for what, c in (("success AUC", cs), ("mean eval return", cr)):
-            rows.append(f"| {algo} | {what} | {', '.join(f'{v:.2f}' for v in c.ref_auc)} | "
+            rows.append(f"| {algo} | {what} | {seeds} | {', '.join(f'{v:.2f}' for v in c.ref_auc)} | "
                         f"{', '.join(f'{v:.2f}' for v in c.other_auc)} | {c.diff:+.2f} "
                         f"[{c.welch_ci[0]:+.2f}, {c.welch_ci[1]:+.2f}] | {c.p:.2f} (min {c.p_min:.2f}) | "
                         f"{c.verdict} |")
     (out / "table.json").write_text(json.dumps(record, indent=1) + "\n")
-    md = ["| method | measure | new path, seeds 0-2 | old path, seeds 0-2 | new - old [Welch 95% CI] | "
-          "exact permutation p | verdict |", "|---|---|---|---|---|---|---|", *rows]
+    md = ["| method | measure | seeds | new path, per seed | old path, per seed | new - old [Welch 95% CI] | "
+          "exact permutation p | verdict |", "|---|---|---|---|---|---|---|---|", *rows]
     (out / "table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
