@@ -100,7 +100,24 @@ def test_the_probe_is_measured_once_per_machine(tmp_path, monkeypatch):
     monkeypatch.setattr(precision, "_MEMO", {})  # a new process: only the file remains
     assert ss.machine_costs(cfg, 2) == first
     kinds = {e["kind"] for e in json.loads(precision.cache_path().read_text())["entries"].values()}
-    assert kinds == {"group.update", "env.step"}
+    assert kinds == {precision.PROBE_KINDS["group"], precision.PROBE_KINDS["env"]}
+
+
+def test_the_probes_time_this_threads_cpu_time_on_one_torch_thread():
+    """A probe cached for the whole machine must not read another process's load: it times the CPU time of
+    its own thread (waiting for the CPU, as sleeping here, does not count), with torch on one thread as every
+    run trains, and gives the thread count back."""
+    import time
+
+    import torch
+
+    before = torch.get_num_threads()
+    with precision.probe_clock("cpu") as clock:
+        assert torch.get_num_threads() == 1
+        t = clock()
+        time.sleep(0.2)
+        slept = clock() - t
+    assert slept < 0.05 and torch.get_num_threads() == before
 
 
 def test_the_sweep_resolves_once_and_hands_the_value_to_every_run(tmp_path, monkeypatch):

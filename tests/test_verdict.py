@@ -153,3 +153,19 @@ def test_the_demo_sentence_on_the_committed_demo_runs():
     s = c.sentence()
     assert c.verdict == "indistinguishable" and s.startswith("CUP and SAC cannot be told apart on hammer-v3 (p = 0.200")
     assert "pool a second group of seeds" in s and "Welch 95% CI" in s and "bootstrap 95% CI" in s
+
+
+def test_the_demo_prints_the_whole_sentence_intervals_included(tmp_path):
+    """The console line is the sentence as written, brackets included: rich's markup would read
+    "[bootstrap 95% CI ...]" as a style tag and drop it (it did, on the console only)."""
+    import io
+
+    from rich.console import Console
+
+    from cuprl.experiments.demo import DemoConfig, print_verdict
+
+    cmp = compare("hammer-v3", "CUP", "SAC", [0.09, 0.05, 0.15], [0.03, 0.0, 0.0], 37500)
+    buf = io.StringIO()
+    print_verdict(Console(file=buf, soft_wrap=True, width=400), cmp, DemoConfig(), tmp_path)
+    out = buf.getvalue()
+    assert cmp.sentence() in out and "[bootstrap 95% CI" in out and "--seed-start 3" in out

@@ -89,14 +89,33 @@ def _cpu_flag(name: str) -> bool:
         return False
 
 
+@contextlib.contextmanager
+def probe_clock(device: str | torch.device = "cpu"):
+    """The clock every timing probe of cuprl reads (precision, group size, the sweeps' cost model), yielded as
+    a function giving seconds: on CPU, the CPU time of the timing thread with torch on one thread (as every
+    run trains), so that other processes' load does not inflate a measurement that is then cached for the
+    machine (a wall-clock probe taken on a busy machine once read 0.69 s for a 0.03 s CUP update and made
+    every later estimate 10x too long); on CUDA, wall time (the GPU's work is not this thread's CPU time)."""
+    if torch.device(device).type != "cpu":
+        yield time.perf_counter
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield time.thread_time
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _time(fn, device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    t = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return time.perf_counter() - t
+    with probe_clock(device) as clock:
+        t = clock()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return clock() - t
 
 
 def _best_of_alternating(fns: dict[str, Any], device: torch.device) -> dict[str, float]:
@@ -189,6 +208,10 @@ def machine_key(device: torch.device | str) -> dict[str, str]:
         key["gpu"] = torch.cuda.get_device_name(device)
     return key
 
+
+PROBE_KINDS = {"score": "precision.score.cpu-time", "group": "group.update.cpu-time", "env": "env.step.cpu-time"}
+"""the cache's kinds of the timing probes (`probe_clock`); ".cpu-time" since they time CPU time, so the
+wall-clock entries cached before are not read (a busy machine's wall clock had poisoned some)"""
 
 _MEMO: dict[str, dict[str, Any]] = {}  # this process's view of the cache (a process never changes its mind)
 
@@ -297,7 +320,7 @@ def auto_precision(kind: str, device: torch.device | str, in_dim: int, hidden: t
         return "fp32", {"value": "fp32", "how": f"capability: {why}"}
     key = {**machine_key(device), "in_dim": in_dim, "hidden": list(hidden), "rows": rows}
     forced = os.environ.get(TEST_PROBE_ENV)
-    timings, where = cached_measurement("precision.score", key, (
+    timings, where = cached_measurement(PROBE_KINDS["score"], key, (
         (lambda: {"fp32": 1.0, "bf16": 1.0 / float(forced)}) if forced
         else (lambda: time_scoring(str(device), in_dim, tuple(hidden), rows))))
     value = choose(timings)

@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 
     from cuprl.config import TrainConfig
     from cuprl.experiments.grid import RunSpec
+    from cuprl.experiments.verdict import Comparison
 
 DEFAULT_TARGET = "hammer-v3"
 DEFAULT_SOURCES = ("zoo:reach-v3", "zoo:push-v3", "zoo:pick-place-v3")
@@ -172,11 +173,17 @@ def write_demo_summary(demo: DemoConfig, runs: Sequence[RunSpec], out: Path, wal
     (out / "demo.json").write_text(json.dumps({
         "demo": dataclasses.asdict(demo), "wall_s": wall_s, "comparison": cmp.to_dict(),
     }, indent=2, default=str) + "\n")
-    console.print(cmp.sentence(), highlight=False)
-    if cmp.verdict == "indistinguishable" and cmp.p_min > ALPHA:
-        console.print(pooling_hint(demo, out), highlight=False)
+    print_verdict(console, cmp, demo, out)
     console.print(f"report: {report}", highlight=False)
     return report
+
+
+def print_verdict(console: Console, cmp: Comparison, demo: DemoConfig, out: Path) -> None:
+    """The verdict's sentence on the console, and how to pool a second group where 3 seeds cannot decide. Markup
+    off: rich would read the sentence's "[bootstrap 95% CI ...]" as a style tag and drop it."""
+    console.print(cmp.sentence(), highlight=False, markup=False)
+    if cmp.verdict == "indistinguishable" and cmp.p_min > ALPHA:
+        console.print(pooling_hint(demo, out), highlight=False, markup=False)
 
 
 def pooling_hint(demo: DemoConfig, out: Path) -> str:

@@ -257,7 +257,7 @@ def _probe_sizes() -> tuple[int, ...]:
 def _group_timing(cfg: Any, spec: Any, max_size: int) -> dict[int, float]:
     """Seconds per run-update of cfg's stacked learner at each probe size up to `max_size` on this machine
     (`time_group_updates`), measured once per machine and cached."""
-    from cuprl.precision import cached_measurement, machine_key, resolve_precision
+    from cuprl.precision import PROBE_KINDS, cached_measurement, machine_key, resolve_precision
 
     resolved, _ = resolve_precision(cfg, spec.observation_dim, spec.action_dim)
     sizes = [s for s in _probe_sizes() if s <= max(1, max_size)]
@@ -265,7 +265,7 @@ def _group_timing(cfg: Any, spec: Any, max_size: int) -> dict[int, float]:
            "hidden": list(cfg.sac.hidden), "batch": cfg.sac.batch_size, "sources": len(cfg.source_specs()),
            "sac_precision": resolved.sac.precision, "score_precision": resolved.cup.score_precision,
            "sizes": sizes}
-    value, _ = cached_measurement("group.update", key, lambda: {
+    value, _ = cached_measurement(PROBE_KINDS["group"], key, lambda: {
         str(k): v for k, v in time_group_updates(resolved, spec.observation_dim, spec.action_dim, sizes).items()})
     return {int(k): float(v) for k, v in value.items()}
 
@@ -287,44 +287,37 @@ def time_group_updates(cfg: Any, obs_dim: int, act_dim: int, sizes: list[int], r
     timing (CUP with its KL term on); its own generators only (the global torch generator is forked)."""
     import torch
 
-    from cuprl.config import CUPConfig
-    from cuprl.learners.grouped import GroupCUP, GroupSAC
+    from cuprl.learners.grouped import build_group, random_batch
+    from cuprl.precision import probe_clock
 
-    sac = cfg.sac
-    cup = dataclasses.replace(cfg.cup if cfg.algo == "cup" else CUPConfig(), kl_start=0)
-    with torch.random.fork_rng(devices=[]):
+    probe_cfg = dataclasses.replace(cfg, cup=dataclasses.replace(cfg.cup, kl_start=0))
+    sources = [_StandInSource(act_dim)] * len(cfg.source_specs())
+    with torch.random.fork_rng(devices=[]), probe_clock(cfg.device) as clock:
         torch.manual_seed(0)
         gen = torch.Generator().manual_seed(0)
         learners, batches = {}, {}
         for size in sizes:
-            seeds = list(range(size))
-            if cfg.algo == "cup":
-                learner = GroupCUP(seeds, obs_dim, act_dim, sac, cup,
-                                   [_StandInSource(act_dim)] * len(cfg.source_specs()), cfg.device)
-            else:
-                learner = GroupSAC(seeds, obs_dim, act_dim, sac, cfg.device)
-            shapes = {"obs": (obs_dim,), "action": (act_dim,), "reward": (), "next_obs": (obs_dim,),
-                      "terminated": (), **learner.extra_fields()}
-            b = {k: torch.randn(size, sac.batch_size, *sh, generator=gen).to(cfg.device) for k, sh in shapes.items()}
-            b["terminated"].zero_()
+            learner = build_group(cfg.algo, list(range(size)), probe_cfg, obs_dim, act_dim, sources)
+            learner.env_step = probe_cfg.cup.kl_start + 1  # CUP's regulariser on: the cost of most of a run
+            b = random_batch(learner, cfg.sac.batch_size, gen)
             learner.update(b)  # warm-up
             learners[size], batches[size] = learner, b
         best = dict.fromkeys(sizes, float("inf"))
         for _ in range(rounds):
             for size in sizes:
-                t = time.perf_counter()
+                t = clock()
                 learners[size].update(batches[size])
-                best[size] = min(best[size], (time.perf_counter() - t) / size)
+                best[size] = min(best[size], (clock() - t) / size)
     return best
 
 
 def env_step_seconds(cfg: Any) -> float:
     """Seconds of one env step of cfg's task with an actor-sized forward for its action (what collection and
     evaluation do per step), best of 3 rounds of 100 steps; measured once per machine and cached."""
-    from cuprl.precision import cached_measurement, machine_key
+    from cuprl.precision import PROBE_KINDS, cached_measurement, machine_key
 
     key = {**machine_key("cpu"), "task": cfg.task, "hidden": list(cfg.sac.hidden)}
-    value, _ = cached_measurement("env.step", key, lambda: {"seconds": _time_env_steps(cfg)})
+    value, _ = cached_measurement(PROBE_KINDS["env"], key, lambda: {"seconds": _time_env_steps(cfg)})
     return float(value["seconds"])
 
 
@@ -334,6 +327,7 @@ def _time_env_steps(cfg: Any, steps: int = 100) -> float:
 
     from cuprl.envs.factory import make_env
     from cuprl.policies.networks import mlp
+    from cuprl.precision import probe_clock
 
     env = make_env(cfg.task, 0)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -343,16 +337,17 @@ def _time_env_steps(cfg: Any, steps: int = 100) -> float:
     rng = np.random.default_rng(0)
     best = float("inf")
     try:
-        obs, _ = env.reset(seed=0)
-        for _ in range(3):
-            t = time.perf_counter()
-            for _ in range(steps):
-                with torch.no_grad():
-                    actor(torch.as_tensor(obs, dtype=torch.float32)[None])
-                obs, _, term, trunc, _ = env.step(rng.uniform(-1, 1, act_dim).astype(np.float32))
-                if term or trunc:
-                    obs, _ = env.reset()
-            best = min(best, (time.perf_counter() - t) / steps)
+        with probe_clock("cpu") as clock:
+            obs, _ = env.reset(seed=0)
+            for _ in range(3):
+                t = clock()
+                for _ in range(steps):
+                    with torch.no_grad():
+                        actor(torch.as_tensor(obs, dtype=torch.float32)[None])
+                    obs, _, term, trunc, _ = env.step(rng.uniform(-1, 1, act_dim).astype(np.float32))
+                    if term or trunc:
+                        obs, _ = env.reset()
+                best = min(best, (clock() - t) / steps)
     finally:
         env.close()
     return best

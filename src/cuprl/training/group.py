@@ -27,7 +27,6 @@ import contextlib
 import dataclasses
 import functools
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -527,9 +526,12 @@ def _probe(algo: str, device: str, obs_dim: int, act_dim: int, hidden: tuple[int
 
 
 def _time_update(learner: GroupSAC, batch: dict[str, torch.Tensor]) -> float:
-    t = time.perf_counter()
-    learner.update(batch)
-    return time.perf_counter() - t
+    from cuprl.precision import probe_clock
+
+    with probe_clock(learner.device) as clock:
+        t = clock()
+        learner.update(batch)
+        return clock() - t
 
 
 class _ProbeSource:
